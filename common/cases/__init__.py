@@ -1,0 +1,1 @@
+"""Simulated case studies: physics as plain functions plus batched simulators."""

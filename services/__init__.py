@@ -1,0 +1,1 @@
+"""coaegis services: thin Zenoh shells around the pure cores in each package."""
