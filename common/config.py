@@ -1,0 +1,227 @@
+"""Run configuration: the paper's co-design hyperparameters per case, TOML overrides, validation.
+
+Resolution order: case preset -> TOML file -> command-line overrides. Every field is
+type-checked; an unknown or ill-typed field raises `ConfigError` naming it and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from common.ppo import PPOConfig
+
+CASES = ("smd", "ppf", "glider")
+MODES = ("gmm", "uniform", "fixed")
+
+
+class ConfigError(ValueError):
+    """A configuration field is unknown, ill-typed or out of range."""
+
+
+@dataclass
+class RunConfig:
+    """One co-design run. Names follow the paper's Algorithm 1 and hyperparameter table."""
+
+    case: str = "smd"
+    """Case study: smd (spring-mass-damper), ppf (pitch-plunge-flap), glider (thermal soaring)."""
+    mode: str = "gmm"
+    """gmm: co-design; uniform: LHS designs over the whole space each outer iteration; fixed: one design."""
+    design: str = ""
+    """The design for mode=fixed, e.g. "k=0.5,c=-0.2"."""
+    seed: int = 0
+    """Seeds every random stream of the run (mixture, envs, action noise, minibatches)."""
+    total_steps: int = 300_000
+    """N_total: environment steps over all slots; must be a multiple of n_env."""
+    n_env: int = 16
+    """N_env: parallel environment slots, spread over the workers."""
+    n_design: int = 8
+    """N_design: initial mixture components."""
+    n_freeze: int = 10
+    """N_freeze: PPO updates before the outer loop may update the mixture (warm start)."""
+    n_inner: int = 3
+    """N_inner: PPO updates per outer iteration (designs are resampled every outer iteration)."""
+    n_prune: int = 5
+    """N_prune: outer iterations between evaluation-and-prune stages."""
+    prune_fraction: float = 0.5
+    """alpha_prune: fraction of live components dropped at each prune stage."""
+    n_step: int = 256
+    """N_step: steps per env slot per PPO batch."""
+    n_eval: int = 8
+    """N_eval: designs sampled per component at each evaluation (the paper leaves it open)."""
+    design_lr: float = 0.05
+    """Adam step size of the mixture update (normalised design coordinates)."""
+    design_steps_per_update: int = 1
+    """Adam steps per mixture update."""
+    init_std_fraction: float = 0.1
+    """Initial standard deviation of every component, as a fraction of each parameter's span."""
+    checkpoint_every: int = 10
+    """Learner and optimiser checkpoint interval, in PPO updates (and always at the end)."""
+    round_timeout_s: float = 120.0
+    """How long the learner waits for one round's fragments before failing the run."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ConfigError(f"{name}: {what} (got {getattr(self, name)!r})")
+
+        need(self.case in CASES, "case", f"must be one of {', '.join(CASES)}")
+        need(self.mode in MODES, "mode", f"must be one of {', '.join(MODES)}")
+        need(self.mode != "fixed" or bool(self.design), "design", "mode=fixed needs a design such as k=0.5,c=-0.2")
+        for name in ("n_env", "n_design", "n_inner", "n_prune", "n_step", "n_eval", "total_steps",
+                     "design_steps_per_update", "checkpoint_every"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        need(self.n_freeze >= 0, "n_freeze", "must be >= 0")
+        need(self.total_steps % self.n_env == 0, "total_steps", f"must be a multiple of n_env={self.n_env}")
+        need(0.0 <= self.prune_fraction < 1.0, "prune_fraction", "must be in [0, 1)")
+        need(self.design_lr > 0 and math.isfinite(self.design_lr), "design_lr", "must be a positive number")
+        need(0 < self.init_std_fraction <= 1, "init_std_fraction", "must be in (0, 1]")
+        need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
+
+    # --- derived schedule quantities ----------------------------------------------------
+    @property
+    def steps_per_round(self) -> int:
+        return self.n_step * self.n_env
+
+    @property
+    def num_rounds(self) -> int:
+        """PPO updates in the run; the last round is shortened to land exactly on total_steps."""
+        return -(-self.total_steps // self.steps_per_round)
+
+    @property
+    def freeze_steps(self) -> int:
+        """The outer loop starts once the step count exceeds N_freeze * N_step * N_env."""
+        return self.n_freeze * self.steps_per_round
+
+    def round_steps(self, round_index: int) -> int:
+        """Steps per slot in round `round_index`."""
+        done = round_index * self.steps_per_round
+        return min(self.n_step, (self.total_steps - done) // self.n_env)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "ppo"}
+        d["ppo"] = self.ppo.to_dict()
+        return d
+
+
+# The paper's table of co-design hyperparameters (appendix), one row per case.
+PRESETS: dict[str, dict[str, Any]] = {
+    "smd": dict(total_steps=300_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=5,
+                prune_fraction=0.5, n_step=256),
+    "ppf": dict(total_steps=600_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=10,
+                prune_fraction=0.5, n_step=256),
+    "glider": dict(total_steps=6_000_000, n_env=128, n_design=16, n_freeze=10, n_inner=2, n_prune=10,
+                   prune_fraction=0.5, n_step=512),
+}
+
+
+def _type_name(tp: Any) -> str:
+    return tp if isinstance(tp, str) else getattr(tp, "__name__", str(tp))
+
+
+def _coerce(section: str, name: str, annotation: str, value: Any) -> Any:
+    """Check a TOML/CLI value against a dataclass field annotation (as a string)."""
+    label = f"{section}{name}"
+    ann = annotation.replace(" ", "")
+    if ann == "bool":
+        if isinstance(value, bool):
+            return value
+    elif ann == "int":
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif ann in ("float", "float|None"):
+        if value is None and ann == "float|None":
+            return None
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif ann == "str":
+        if isinstance(value, str):
+            return value
+    elif ann.startswith("tuple[int"):
+        if isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            return tuple(value)
+    else:
+        raise ConfigError(f"{label}: unsupported field type {annotation}")
+    raise ConfigError(f"{label}: expected {ann}, got {type(value).__name__} {value!r}")
+
+
+def _apply(target_fields: dict[str, str], section: str, values: dict) -> dict:
+    out = {}
+    for key, value in values.items():
+        if key not in target_fields:
+            allowed = ", ".join(sorted(target_fields))
+            raise ConfigError(f"{section}{key}: unknown field (allowed: {allowed})")
+        out[key] = _coerce(section, key, target_fields[key], value)
+    return out
+
+
+def build_config(case: str = "smd", file: str | Path | None = None, overrides: dict | None = None) -> RunConfig:
+    """Preset for `case`, then the TOML file, then `overrides` (flat; 'ppo.x' keys for PPO fields)."""
+    run_fields = {f.name: _type_name(f.type) for f in fields(RunConfig) if f.name != "ppo"}
+    ppo_fields = {f.name: _type_name(f.type) for f in fields(PPOConfig)}
+    top: dict[str, Any] = {}
+    ppo: dict[str, Any] = {}
+    if file is not None:
+        try:
+            data = tomllib.loads(Path(file).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"config file {file}: {exc}") from None
+        ppo_table = data.pop("ppo", {})
+        if not isinstance(ppo_table, dict):
+            raise ConfigError("ppo: expected a table")
+        top.update(_apply(run_fields, "", data))
+        ppo.update(_apply(ppo_fields, "ppo.", ppo_table))
+    for key, value in (overrides or {}).items():
+        if key.startswith("ppo."):
+            ppo.update(_apply(ppo_fields, "ppo.", {key[4:]: value}))
+        else:
+            top.update(_apply(run_fields, "", {key: value}))
+    case = top.get("case", case)
+    if case not in PRESETS:
+        raise ConfigError(f"case: must be one of {', '.join(CASES)} (got {case!r})")
+    merged = {**PRESETS[case], "case": case, **top}
+    try:
+        ppo_config = PPOConfig(**ppo)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return RunConfig(**merged, ppo=ppo_config)
+
+
+def config_from_dict(d: dict) -> RunConfig:
+    """Inverse of RunConfig.to_dict (used for resolved configs in run directories)."""
+    d = dict(d)
+    ppo = d.pop("ppo", {})
+    overrides = {**d, **{f"ppo.{k}": v for k, v in ppo.items() if v is not None}}
+    return build_config(d.get("case", "smd"), overrides=overrides)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(config: RunConfig) -> str:
+    d = config.to_dict()
+    ppo = d.pop("ppo")
+    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items()]
+    lines += ["", "[ppo]"] + [f"{k} = {_toml_value(v)}" for k, v in ppo.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def replace(config: RunConfig, **changes: Any) -> RunConfig:
+    return dataclasses.replace(config, **changes)

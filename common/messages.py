@@ -1,0 +1,356 @@
+"""Wire messages: msgpack maps with an explicit schema name and version.
+
+Every message is a msgpack map ``{"schema": <kind>, "v": SCHEMA_VERSION, ...fields}``.
+Arrays travel as ``{"dtype": str, "shape": [..], "data": bytes}`` (C order, little endian).
+
+`encode(kind, fields)` checks what we send; `decode(kind, payload)` checks what we receive:
+types, array dtypes and shapes (against each other and against the declared sizes), value
+ranges and finiteness. Anything wrong raises `MessageError` whose `reason` is a short,
+stable tag suitable for a per-topic rejection counter, and whose text says what was wrong.
+Decoding never returns a half-checked message.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+"""Hard cap on any message; the largest legitimate ones (fragments, weights) are far smaller."""
+
+_DTYPES = {"float32", "float64", "int32", "int64", "uint64", "bool"}
+
+
+class MessageError(ValueError):
+    """A message failed validation; `reason` is a short tag for counters."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason, self.detail = reason, detail
+
+
+# --- arrays ------------------------------------------------------------------------------
+
+def pack_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    if a.dtype.name not in _DTYPES:
+        raise MessageError("bad_dtype", f"cannot send dtype {a.dtype}")
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.astype(a.dtype.newbyteorder("<")).tobytes()}
+
+
+def unpack_array(obj: Any, field: str, dtype: str, shape: tuple, finite: bool = True) -> np.ndarray:
+    """Decode and check an array; `shape` entries may be None (any size) and are filled in place."""
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise MessageError("bad_type", f"{field}: expected an array map")
+    if obj["dtype"] != dtype:
+        raise MessageError("bad_dtype", f"{field}: dtype {obj['dtype']!r}, expected {dtype}")
+    got = obj["shape"]
+    if not isinstance(got, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in got):
+        raise MessageError("bad_shape", f"{field}: malformed shape {got!r}")
+    if len(got) != len(shape) or any(e is not None and e != g for e, g in zip(shape, got)):
+        raise MessageError("bad_shape", f"{field}: shape {tuple(got)}, expected {shape}")
+    data = obj["data"]
+    if not isinstance(data, bytes):
+        raise MessageError("bad_type", f"{field}: data is not bytes")
+    np_dtype = np.dtype(dtype).newbyteorder("<")
+    if len(data) != math.prod(got) * np_dtype.itemsize:
+        raise MessageError("bad_shape", f"{field}: {len(data)} bytes do not match shape {tuple(got)}")
+    arr = np.frombuffer(data, dtype=np_dtype).reshape(got).astype(np.dtype(dtype))
+    if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise MessageError("non_finite", f"{field}: contains NaN or inf")
+    return arr
+
+
+# --- scalar field checks -----------------------------------------------------------------
+
+def _int(obj: dict, field: str, lo: int = 0, hi: int = 2**62) -> int:
+    v = obj.get(field)
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise MessageError("bad_type", f"{field}: expected an integer, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise MessageError("out_of_range", f"{field}: {v} not in [{lo}, {hi}]")
+    return v
+
+
+def _float(obj: dict, field: str) -> float:
+    v = obj.get(field)
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        raise MessageError("bad_type", f"{field}: expected a number, got {type(v).__name__}")
+    if not math.isfinite(v):
+        raise MessageError("non_finite", f"{field}: {v}")
+    return float(v)
+
+
+def _str(obj: dict, field: str, choices: set[str] | None = None, max_len: int = 256) -> str:
+    v = obj.get(field)
+    if not isinstance(v, str) or not v or len(v) > max_len:
+        raise MessageError("bad_type", f"{field}: expected a non-empty string")
+    if choices is not None and v not in choices:
+        raise MessageError("out_of_range", f"{field}: {v!r} not one of {sorted(choices)}")
+    return v
+
+
+def _bool(obj: dict, field: str) -> bool:
+    v = obj.get(field)
+    if not isinstance(v, bool):
+        raise MessageError("bad_type", f"{field}: expected a boolean")
+    return v
+
+
+def _list(obj: dict, field: str, max_len: int = 100_000) -> list:
+    v = obj.get(field)
+    if not isinstance(v, list) or len(v) > max_len:
+        raise MessageError("bad_type", f"{field}: expected a list")
+    return v
+
+
+def _map(obj: dict, field: str) -> dict:
+    v = obj.get(field)
+    if not isinstance(v, dict):
+        raise MessageError("bad_type", f"{field}: expected a map")
+    return v
+
+
+def _slot_ids(obj: dict, field: str, n: int | None = None) -> np.ndarray:
+    ids = unpack_array(obj.get(field), field, "int32", (n,))
+    if ids.size and (ids.min() < 0 or len(np.unique(ids)) != ids.size):
+        raise MessageError("out_of_range", f"{field}: ids must be distinct and non-negative")
+    return ids
+
+
+# --- message kinds -------------------------------------------------------------------------
+# Each decoder takes the raw map and returns a plain dict with numpy arrays in place.
+
+def _decode_weights(m: dict) -> dict:
+    tensors_in = _map(m, "tensors")
+    if not tensors_in or len(tensors_in) > 256:
+        raise MessageError("bad_shape", "tensors: expected 1..256 named tensors")
+    tensors = {}
+    for name, arr in tensors_in.items():
+        if not isinstance(name, str):
+            raise MessageError("bad_type", "tensors: names must be strings")
+        shape = tuple(arr.get("shape", [])) if isinstance(arr, dict) and isinstance(arr.get("shape"), list) else ()
+        tensors[name] = unpack_array(arr, f"tensors.{name}", "float32", shape)
+    obs_mean = unpack_array(m.get("obs_mean"), "obs_mean", "float64", (None,))
+    obs_var = unpack_array(m.get("obs_var"), "obs_var", "float64", obs_mean.shape)
+    if (obs_var < 0).any():
+        raise MessageError("out_of_range", "obs_var: negative variance")
+    return {"version": _int(m, "version"), "tensors": tensors, "obs_mean": obs_mean, "obs_var": obs_var}
+
+
+def _decode_round(m: dict) -> dict:
+    allocation = _decode_allocation(_map(m, "allocation"))
+    assignment = {}
+    for worker, slots in _map(m, "assignment").items():
+        if not isinstance(worker, str):
+            raise MessageError("bad_type", "assignment: worker ids must be strings")
+        ids = _slot_ids({"s": slots}, "s")
+        if ids.size and ids.max() >= allocation["n_env"]:
+            raise MessageError("out_of_range", f"assignment: slot {ids.max()} beyond n_env={allocation['n_env']}")
+        assignment[worker] = ids
+    return {
+        "version": _int(m, "version"),
+        "n_steps": _int(m, "n_steps", 1, 1_000_000),
+        "assignment": assignment,
+        "allocation": allocation,
+    }
+
+
+def _decode_allocation(m: dict) -> dict:
+    n = _int(m, "n_env", 1, 1_000_000)
+    designs = unpack_array(m.get("designs"), "designs", "float64", (n, None))
+    return {
+        "epoch": _int(m, "epoch"),
+        "valid_from_version": _int(m, "valid_from_version"),
+        "n_env": n,
+        "designs": designs,
+        "components": unpack_array(m.get("components"), "components", "int32", (n,)),
+    }
+
+
+def _decode_fragment(m: dict) -> dict:
+    T = _int(m, "n_steps", 1, 1_000_000)
+    n = _int(m, "n_slots", 1, 1_000_000)
+    obs_dim = _int(m, "obs_dim", 1, 10_000)
+    act_dim = _int(m, "act_dim", 1, 10_000)
+    design_dim = _int(m, "design_dim", 1, 10_000)
+    out = {
+        "worker": _str(m, "worker"),
+        "version": _int(m, "version"),
+        "epoch": _int(m, "epoch"),
+        "slots": _slot_ids(m, "slots", n),
+        "designs": unpack_array(m.get("designs"), "designs", "float32", (n, design_dim)),
+        "obs": unpack_array(m.get("obs"), "obs", "float32", (T, n, obs_dim)),
+        "actions": unpack_array(m.get("actions"), "actions", "float32", (T, n, act_dim)),
+        "logprobs": unpack_array(m.get("logprobs"), "logprobs", "float32", (T, n)),
+        "rewards": unpack_array(m.get("rewards"), "rewards", "float64", (T, n)),
+        "terminations": unpack_array(m.get("terminations"), "terminations", "bool", (T, n)),
+        "truncations": unpack_array(m.get("truncations"), "truncations", "bool", (T, n)),
+        "values": unpack_array(m.get("values"), "values", "float32", (T, n)),
+        "bootstrap_values": unpack_array(m.get("bootstrap_values"), "bootstrap_values", "float32", (T, n)),
+        "last_values": unpack_array(m.get("last_values"), "last_values", "float32", (n,)),
+        "episode_returns": unpack_array(m.get("episode_returns"), "episode_returns", "float64", (None,)),
+    }
+    if (np.abs(out["designs"]) > 1.0 + 1e-6).any():
+        raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
+    n_done = int((out["terminations"] | out["truncations"]).sum())
+    if out["episode_returns"].size != n_done:
+        raise MessageError("bad_shape", f"episode_returns: {out['episode_returns'].size} entries for {n_done} episode ends")
+    return out
+
+
+def _decode_episode(m: dict) -> dict:
+    return {
+        "worker": _str(m, "worker"),
+        "slot": _int(m, "slot"),
+        "index": _int(m, "index"),
+        "epoch": _int(m, "epoch"),
+        "version": _int(m, "version"),
+        "component": _int(m, "component", -1),
+        "design": unpack_array(m.get("design"), "design", "float64", (None,)),
+        "return": _float(m, "return"),
+        "length": _int(m, "length", 1),
+    }
+
+
+def _decode_eval_request(m: dict) -> dict:
+    k = _int(m, "n_items", 1, 1_000_000)
+    designs = unpack_array(m.get("designs"), "designs", "float64", (k, None))
+    assignment = {}
+    for worker, items in _map(m, "assignment").items():
+        if not isinstance(worker, str):
+            raise MessageError("bad_type", "assignment: worker ids must be strings")
+        idx = _slot_ids({"s": items}, "s")
+        if idx.size and idx.max() >= k:
+            raise MessageError("out_of_range", "assignment: item index beyond n_items")
+        assignment[worker] = idx
+    return {
+        "request": _int(m, "request"),
+        "version": _int(m, "version"),
+        "designs": designs,
+        "seeds": unpack_array(m.get("seeds"), "seeds", "uint64", (k,)),
+        "assignment": assignment,
+    }
+
+
+def _decode_eval_result(m: dict) -> dict:
+    k = _int(m, "n_items", 0, 1_000_000)
+    return {
+        "request": _int(m, "request"),
+        "worker": _str(m, "worker"),
+        "items": _slot_ids(m, "items", k),
+        "returns": unpack_array(m.get("returns"), "returns", "float64", (k,)),
+        "lengths": unpack_array(m.get("lengths"), "lengths", "int32", (k,)),
+    }
+
+
+def _decode_allocation_request(m: dict) -> dict:
+    return {"version": _int(m, "version"), "step": _int(m, "step"), "episodes": _int(m, "episodes")}
+
+
+def _decode_finish_request(m: dict) -> dict:
+    return {"version": _int(m, "version"), "step": _int(m, "step"), "episodes": _int(m, "episodes")}
+
+
+def _decode_final_report(m: dict) -> dict:
+    return {"components": _list(m, "components"), "best_design": _map(m, "best_design"),
+            "best_eval_return": _float(m, "best_eval_return")}
+
+
+def _decode_distribution(m: dict) -> dict:
+    comps = _list(m, "components", 10_000)
+    for c in comps:
+        if not isinstance(c, dict) or not isinstance(c.get("mean"), list):
+            raise MessageError("bad_type", "components: each needs a mean list")
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in c["mean"]):
+            raise MessageError("non_finite", "components: mean must be finite numbers")
+    return {
+        "step": _int(m, "step"),
+        "version": _int(m, "version"),
+        "epoch": _int(m, "epoch"),
+        "phase": _str(m, "phase", {"freeze", "codesign", "evaluating", "finished"}),
+        "mode": _str(m, "mode", {"gmm", "uniform", "fixed"}),
+        "space": _map(m, "space"),
+        "components": comps,
+        "ranking": _list(m, "ranking"),
+        "prune_events": _list(m, "prune_events"),
+        "recent_designs": _list(m, "recent_designs"),
+        "n_updates": _int(m, "n_updates"),
+    }
+
+
+def _decode_metrics(m: dict) -> dict:
+    values = _map(m, "values")
+    for k, v in values.items():
+        if not isinstance(k, str) or not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise MessageError("bad_type", "values: expected name -> number")
+    return {"step": _int(m, "step"), "version": _int(m, "version"), "values": dict(values)}
+
+
+def _decode_control(m: dict) -> dict:
+    return {"command": _str(m, "command", {"stop"}), "reason": _str(m, "reason", max_len=2000)}
+
+
+DECODERS: dict[str, Callable[[dict], dict]] = {
+    "weights": _decode_weights,
+    "round": _decode_round,
+    "allocation": _decode_allocation,
+    "fragment": _decode_fragment,
+    "episode": _decode_episode,
+    "eval_request": _decode_eval_request,
+    "eval_result": _decode_eval_result,
+    "allocation_request": _decode_allocation_request,
+    "finish_request": _decode_finish_request,
+    "final_report": _decode_final_report,
+    "distribution": _decode_distribution,
+    "metrics": _decode_metrics,
+    "control": _decode_control,
+}
+
+
+def _to_wire(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return pack_array(value)
+    if isinstance(value, dict):
+        return {k: _to_wire(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_wire(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def encode(kind: str, fields: dict) -> bytes:
+    """Serialise a message; it is decoded once locally so we never send what we would reject."""
+    if kind not in DECODERS:
+        raise ValueError(f"unknown message kind {kind!r}")
+    wire = {"schema": kind, "v": SCHEMA_VERSION, **_to_wire(fields)}
+    payload = msgpack.packb(wire, use_bin_type=True)
+    DECODERS[kind](msgpack.unpackb(payload, raw=False, strict_map_key=False))
+    return payload
+
+
+def decode(kind: str, payload: bytes) -> dict:
+    """Parse and validate a message of `kind`; raises MessageError on anything malformed."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("too_large", f"{len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=False, max_bin_len=MAX_PAYLOAD_BYTES)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError("not_msgpack", f"cannot unpack: {exc.__class__.__name__}") from None
+    if not isinstance(raw, dict):
+        raise MessageError("bad_type", "top level is not a map")
+    if raw.get("schema") != kind:
+        raise MessageError("wrong_schema", f"schema {raw.get('schema')!r}, expected {kind!r}")
+    if raw.get("v") != SCHEMA_VERSION:
+        raise MessageError("wrong_version", f"schema version {raw.get('v')!r}, expected {SCHEMA_VERSION}")
+    try:
+        return DECODERS[kind](raw)
+    except MessageError:
+        raise
+    except Exception as exc:  # a decoder bug must still reject, never crash a service
+        raise MessageError("malformed", f"{exc.__class__.__name__}: {exc}") from None

@@ -1,0 +1,388 @@
+"""Design-conditioned PPO: the inner loop of co-design.
+
+Read top to bottom: hyperparameters, running statistics, the actor-critic, the rollout
+batch a learner assembles from workers' fragments, GAE, and the clipped-surrogate update.
+The policy sees the (normalised) observation concatenated with the normalised design, so
+one network controls every design the outer loop proposes.
+
+Nothing here knows about processes or transport: a learner service feeds `PPOLearner` with
+`RolloutBatch`es and ships `PPOLearner.policy_state()` to workers, which rebuild a `Policy`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.distributions import Normal
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters (defaults follow CleanRL's continuous-action PPO)."""
+
+    learning_rate: float = 3e-4
+    """Adam step size for actor and critic."""
+    anneal_lr: bool = True
+    """Linearly anneal the learning rate to zero over the run's updates."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    num_minibatches: int = 8
+    """Minibatches per epoch (4096 transitions -> 512 per minibatch)."""
+    update_epochs: int = 10
+    """Passes over each batch."""
+    norm_adv: bool = True
+    """Normalise advantages within each minibatch."""
+    clip_coef: float = 0.2
+    """Surrogate clipping epsilon."""
+    clip_vloss: bool = True
+    """Clip the value loss around the rollout's value estimates."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    target_kl: float | None = None
+    """Stop the epoch loop early once the approximate KL exceeds this (None: never)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of both actor and critic (tanh)."""
+    init_log_std: float = 0.0
+    """Initial state-independent log standard deviation of the Gaussian policy."""
+    normalize_obs: bool = True
+    """Running mean/std observation normalisation (statistics travel with the weights)."""
+    normalize_reward: bool = True
+    """Scale rewards by the running std of the discounted return (learner-side only)."""
+    clip_obs: float = 10.0
+    """Clip normalised observations to +-clip_obs."""
+    clip_reward: float = 10.0
+    """Clip scaled rewards to +-clip_reward."""
+
+    def __post_init__(self) -> None:
+        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
+        checks = {
+            "learning_rate": self.learning_rate > 0,
+            "gamma": 0 < self.gamma <= 1,
+            "gae_lambda": 0 <= self.gae_lambda <= 1,
+            "num_minibatches": self.num_minibatches >= 1,
+            "update_epochs": self.update_epochs >= 1,
+            "clip_coef": self.clip_coef > 0,
+            "max_grad_norm": self.max_grad_norm > 0,
+            "hidden_sizes": len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"ppo.{name}: invalid value {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+
+class RunningMeanStd:
+    """Running mean and variance over a stream of batches (Chan et al.'s parallel update)."""
+
+    def __init__(self, shape: tuple[int, ...] = ()):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        self.count = 1e-4
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = np.asarray(batch, np.float64)
+        b_mean, b_var, b_count = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+        delta = b_mean - self.mean
+        total = self.count + b_count
+        self.mean = self.mean + delta * b_count / total
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state(self) -> dict:
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": float(self.count)}
+
+    def load(self, state: dict) -> None:
+        self.mean = np.array(state["mean"], np.float64)
+        self.var = np.array(state["var"], np.float64)
+        self.count = float(state["count"])
+
+
+def normalise_obs(obs: np.ndarray, mean: np.ndarray, var: np.ndarray, clip: float) -> np.ndarray:
+    """(obs - mean) / std, clipped; float32 for the network."""
+    return np.clip((obs - mean) / np.sqrt(var + 1e-8), -clip, clip).astype(np.float32)
+
+
+def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, out_std: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [layer_init(nn.Linear(in_dim, width)), nn.Tanh()]
+        in_dim = width
+    layers.append(layer_init(nn.Linear(in_dim, out_dim), std=out_std))
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Separate actor and critic MLPs on [normalised obs, normalised design]."""
+
+    def __init__(self, obs_dim: int, design_dim: int, act_dim: int, hidden_sizes=(64, 64), init_log_std=0.0):
+        super().__init__()
+        in_dim = obs_dim + design_dim
+        self.critic = mlp(in_dim, tuple(hidden_sizes), 1, out_std=1.0)
+        self.actor_mean = mlp(in_dim, tuple(hidden_sizes), act_dim, out_std=0.01)
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+
+    def get_value(self, x: torch.Tensor) -> torch.Tensor:
+        return self.critic(x).squeeze(-1)
+
+    def get_action_and_value(self, x: torch.Tensor, action: torch.Tensor | None = None):
+        mean = self.actor_mean(x)
+        std = torch.exp(self.actor_logstd.expand_as(mean))
+        dist = Normal(mean, std)
+        if action is None:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.get_value(x)
+
+
+class Policy:
+    """Inference-side policy a rollout worker rebuilds from a weights message.
+
+    Action noise is supplied by the caller (one generator per env slot), so a slot's
+    actions depend only on its own stream, not on which worker steps it.
+    """
+
+    def __init__(self, model: ActorCritic, obs_mean: np.ndarray, obs_var: np.ndarray, clip_obs: float, normalize: bool):
+        self.model = model.eval()
+        self.obs_mean, self.obs_var = obs_mean, obs_var
+        self.clip_obs, self.normalize = clip_obs, normalize
+
+    def _inputs(self, obs: np.ndarray, designs_norm: np.ndarray) -> torch.Tensor:
+        o = normalise_obs(obs, self.obs_mean, self.obs_var, self.clip_obs) if self.normalize else obs.astype(np.float32)
+        return torch.from_numpy(np.concatenate([o, designs_norm.astype(np.float32)], axis=-1))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, designs_norm: np.ndarray, noise: np.ndarray | None):
+        """Returns (unclipped action, log-prob, value); `noise=None` gives the deterministic mean."""
+        x = self._inputs(obs, designs_norm)
+        mean = self.model.actor_mean(x)
+        log_std = self.model.actor_logstd.expand_as(mean)
+        if noise is None:
+            action = mean
+        else:
+            action = mean + torch.exp(log_std) * torch.from_numpy(noise.astype(np.float32))
+        logprob = Normal(mean, torch.exp(log_std)).log_prob(action).sum(-1)
+        value = self.model.get_value(x)
+        return action.numpy(), logprob.numpy(), value.numpy()
+
+    @torch.no_grad()
+    def value(self, obs: np.ndarray, designs_norm: np.ndarray) -> np.ndarray:
+        return self.model.get_value(self._inputs(obs, designs_norm)).numpy()
+
+
+@dataclass
+class RolloutBatch:
+    """One on-policy batch, time-major: T steps of n env slots, ordered by slot id.
+
+    obs are raw (un-normalised) observations; actions are the unclipped samples whose
+    log-probs the workers recorded; `bootstrap_values` holds V(final obs) on truncated steps;
+    `last_values` is V of the state after the last step of each slot.
+    """
+
+    obs: np.ndarray  # (T, n, obs_dim) float32
+    designs: np.ndarray  # (n, design_dim) float32, normalised to [-1, 1]
+    actions: np.ndarray  # (T, n, act_dim) float32
+    logprobs: np.ndarray  # (T, n) float32
+    rewards: np.ndarray  # (T, n) float64
+    terminations: np.ndarray  # (T, n) bool
+    truncations: np.ndarray  # (T, n) bool
+    values: np.ndarray  # (T, n) float32
+    bootstrap_values: np.ndarray  # (T, n) float32
+    last_values: np.ndarray  # (n,) float32
+
+    @property
+    def num_steps(self) -> int:
+        return self.rewards.shape[0]
+
+    @property
+    def num_slots(self) -> int:
+        return self.rewards.shape[1]
+
+
+def compute_gae(rewards, values, terminations, truncations, bootstrap_values, last_values, gamma, gae_lambda):
+    """Generalised advantage estimation over a (T, n) batch.
+
+    A truncated step (time limit or a design change) bootstraps from the value of the state
+    it ended in; a terminated step bootstraps from zero; the recursion never crosses an
+    episode boundary.
+    """
+    next_values = np.empty_like(values, dtype=np.float64)
+    next_values[:-1] = values[1:]
+    next_values[-1] = last_values
+    next_values = np.where(truncations, bootstrap_values, next_values)
+    next_values = np.where(terminations, 0.0, next_values)
+    deltas = rewards + gamma * next_values - values
+    episode_ends = terminations | truncations
+    advantages = np.zeros_like(deltas)
+    last_gae = np.zeros(rewards.shape[1])
+    for t in reversed(range(rewards.shape[0])):
+        last_gae = deltas[t] + gamma * gae_lambda * (~episode_ends[t]) * last_gae
+        advantages[t] = last_gae
+    return advantages, advantages + values
+
+
+class PPOLearner:
+    """Owns the actor-critic, its Adam optimiser and the normalisers; one `update` per batch."""
+
+    def __init__(self, obs_dim: int, design_dim: int, act_dim: int, num_slots: int, config: PPOConfig,
+                 total_updates: int, seed: int = 0):
+        self.config, self.total_updates = config, max(int(total_updates), 1)
+        self.obs_dim, self.design_dim, self.act_dim = obs_dim, design_dim, act_dim
+        torch.manual_seed(seed)
+        self.model = ActorCritic(obs_dim, design_dim, act_dim, config.hidden_sizes, config.init_log_std)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate, eps=1e-5)
+        self.minibatch_generator = torch.Generator().manual_seed(seed + 1)
+        self.obs_rms = RunningMeanStd((obs_dim,))
+        self.return_rms = RunningMeanStd(())
+        self.discounted_returns = np.zeros(num_slots)  # per slot, for reward scaling
+        self.num_updates = 0
+
+    # --- what workers need -------------------------------------------------------------
+    def policy_state(self) -> dict:
+        """Weights and normaliser statistics a worker needs to act as this version."""
+        return {
+            "tensors": {k: v.detach().numpy().copy() for k, v in self.model.state_dict().items()},
+            "obs_mean": self.obs_rms.mean.astype(np.float64),
+            "obs_var": self.obs_rms.var.astype(np.float64),
+        }
+
+    # --- the update ----------------------------------------------------------------------
+    def scale_rewards(self, rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+        """Divide by the running std of the discounted return (Gymnasium's NormalizeReward, per slot)."""
+        if not self.config.normalize_reward:
+            return rewards
+        returns_seen = np.empty_like(rewards)
+        for t in range(rewards.shape[0]):
+            self.discounted_returns = self.discounted_returns * self.config.gamma + rewards[t]
+            returns_seen[t] = self.discounted_returns
+            self.discounted_returns = np.where(episode_ends[t], 0.0, self.discounted_returns)
+        self.return_rms.update(returns_seen.reshape(-1))
+        scaled = rewards / np.sqrt(self.return_rms.var + 1e-8)
+        return np.clip(scaled, -self.config.clip_reward, self.config.clip_reward)
+
+    def update(self, batch: RolloutBatch) -> dict:
+        cfg = self.config
+        T, n = batch.num_steps, batch.num_slots
+        if cfg.anneal_lr:
+            frac = 1.0 - self.num_updates / self.total_updates
+            self.optimizer.param_groups[0]["lr"] = max(frac, 0.0) * cfg.learning_rate
+        # Inputs exactly as the workers saw them: normalised with this version's statistics.
+        if cfg.normalize_obs:
+            obs_norm = normalise_obs(batch.obs, self.obs_rms.mean, self.obs_rms.var, cfg.clip_obs)
+        else:
+            obs_norm = batch.obs.astype(np.float32)
+        designs = np.broadcast_to(batch.designs[None], (T, n, self.design_dim))
+        inputs = np.concatenate([obs_norm, designs.astype(np.float32)], axis=-1)
+
+        episode_ends = batch.terminations | batch.truncations
+        rewards = self.scale_rewards(batch.rewards.astype(np.float64), episode_ends)
+        advantages, returns = compute_gae(
+            rewards, batch.values.astype(np.float64), batch.terminations, batch.truncations,
+            batch.bootstrap_values.astype(np.float64), batch.last_values.astype(np.float64),
+            cfg.gamma, cfg.gae_lambda)
+
+        b_inputs = torch.from_numpy(inputs.reshape(T * n, -1))
+        b_actions = torch.from_numpy(batch.actions.reshape(T * n, self.act_dim).astype(np.float32))
+        b_logprobs = torch.from_numpy(batch.logprobs.reshape(-1).astype(np.float32))
+        b_advantages = torch.from_numpy(advantages.reshape(-1).astype(np.float32))
+        b_returns = torch.from_numpy(returns.reshape(-1).astype(np.float32))
+        b_values = torch.from_numpy(batch.values.reshape(-1).astype(np.float32))
+
+        batch_size = T * n
+        minibatch_size = max(batch_size // cfg.num_minibatches, 1)
+        clipfracs, approx_kl = [], torch.tensor(0.0)
+        pg_loss = v_loss = entropy_loss = torch.tensor(0.0)
+        self.model.train()
+        for _ in range(cfg.update_epochs):
+            order = torch.randperm(batch_size, generator=self.minibatch_generator)
+            for start in range(0, batch_size, minibatch_size):
+                mb = order[start:start + minibatch_size]
+                _, new_logprob, entropy, new_value = self.model.get_action_and_value(b_inputs[mb], b_actions[mb])
+                log_ratio = new_logprob - b_logprobs[mb]
+                ratio = log_ratio.exp()
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1) - log_ratio).mean()
+                    clipfracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
+                mb_adv = b_advantages[mb]
+                if cfg.norm_adv and len(mb) > 1:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = torch.max(-mb_adv * ratio,
+                                    -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+                if cfg.clip_vloss:
+                    v_unclipped = (new_value - b_returns[mb]) ** 2
+                    v_clipped = b_values[mb] + torch.clamp(new_value - b_values[mb], -cfg.clip_coef, cfg.clip_coef)
+                    v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_returns[mb]) ** 2).mean()
+                else:
+                    v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
+                entropy_loss = entropy.mean()
+                loss = pg_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+            if cfg.target_kl is not None and approx_kl > cfg.target_kl:
+                break
+        self.model.eval()
+
+        if cfg.normalize_obs:  # next version acts with statistics that include this batch
+            self.obs_rms.update(batch.obs.reshape(-1, self.obs_dim))
+        self.num_updates += 1
+        var_returns = np.var(returns)
+        explained_var = float("nan") if var_returns == 0 else float(1 - np.var(returns - batch.values) / var_returns)
+        return {
+            "learning_rate": float(self.optimizer.param_groups[0]["lr"]),
+            "policy_loss": float(pg_loss.item()),
+            "value_loss": float(v_loss.item()),
+            "entropy": float(entropy_loss.item()),
+            "approx_kl": float(approx_kl.item()),
+            "clip_fraction": float(np.mean(clipfracs)) if clipfracs else 0.0,
+            "explained_variance": explained_var,
+            "action_std": float(torch.exp(self.model.actor_logstd).mean().item()),
+        }
+
+    # --- checkpoints ----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "minibatch_generator": self.minibatch_generator.get_state(),
+            "obs_rms": self.obs_rms.state(),
+            "return_rms": self.return_rms.state(),
+            "discounted_returns": self.discounted_returns.copy(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.minibatch_generator.set_state(state["minibatch_generator"])
+        self.obs_rms.load(state["obs_rms"])
+        self.return_rms.load(state["return_rms"])
+        self.discounted_returns = np.array(state["discounted_returns"])
+        self.num_updates = int(state["num_updates"])
+
+
+def policy_from_state(state: dict, obs_dim: int, design_dim: int, act_dim: int, config: PPOConfig) -> Policy:
+    """Rebuild an inference `Policy` from `PPOLearner.policy_state()` (e.g. a decoded weights message)."""
+    model = ActorCritic(obs_dim, design_dim, act_dim, config.hidden_sizes, config.init_log_std)
+    model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state["tensors"].items()})
+    return Policy(model, np.asarray(state["obs_mean"]), np.asarray(state["obs_var"]), config.clip_obs,
+                  config.normalize_obs)

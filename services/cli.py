@@ -1,0 +1,94 @@
+"""The `coaegis` command: run a study locally, or start one service of a distributed run."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from common.config import MODES, ConfigError, build_config
+
+SERVICES = {
+    "worker": "services.rollout_worker.service",
+    "learner": "services.learner.service",
+    "optimiser": "services.design_optimiser.service",
+}
+
+
+def parse_set(items: list[str]) -> dict:
+    """--set key=value pairs; values parsed as TOML scalars (numbers, booleans, "strings", [lists])."""
+    import tomllib
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value  # a bare word is a string
+    return out
+
+
+def cmd_run(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="coaegis run", description="run a co-design study on this machine")
+    p.add_argument("case", help="case study: smd, ppf or glider")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="rollout worker processes (default: one per core)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--mode", choices=MODES)
+    p.add_argument("--design", help="the design for --mode fixed, e.g. k=0.5,c=-0.2")
+    p.add_argument("--total-steps", type=int)
+    p.add_argument("--run-dir", help="run directory (default runs/<run-id>)")
+    p.add_argument("--config", help="TOML file overriding the case preset")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config field, e.g. --set n_eval=16 --set ppo.learning_rate=1e-3")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        overrides = parse_set(args.set)
+        for name in ("seed", "mode", "design", "total_steps"):
+            if getattr(args, name) is not None:
+                overrides[name] = getattr(args, name)
+        config = build_config(args.case, file=args.config, overrides=overrides)
+        if config.case != args.case:
+            raise ConfigError(f"case: the config file says {config.case!r} but the command line says {args.case!r}")
+        if args.workers < 1:
+            raise ConfigError(f"--workers: must be >= 1 (got {args.workers})")
+        from common.cases import get_case
+
+        case = get_case(config.case)
+        if config.mode == "fixed":
+            case.design_space.parse(config.design)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from services.launcher.local import run_local
+
+    return run_local(config, args.workers, args.run_dir, progress=not args.no_progress)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = ["run", *SERVICES]
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: coaegis {" + ",".join(commands) + "} ...\n\n"
+              "  run CASE     run a co-design study locally (optimiser, learner, workers as processes)\n"
+              "  worker       start a rollout worker of a distributed run\n"
+              "  learner      start the learner of a distributed run\n"
+              "  optimiser    start the design optimiser of a distributed run\n")
+        sys.exit(0 if argv else 2)
+    command, rest = argv[0], argv[1:]
+    if command == "run":
+        sys.exit(cmd_run(rest))
+    if command in SERVICES:
+        import importlib
+
+        importlib.import_module(SERVICES[command]).main(rest)
+        return
+    print(f"error: unknown command {command!r} (choose from {', '.join(commands)})", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

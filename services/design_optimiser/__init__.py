@@ -1,0 +1,1 @@
+"""Design optimiser service: the Gaussian-mixture outer loop, allocation and pruning."""

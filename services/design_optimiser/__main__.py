@@ -1,0 +1,3 @@
+from services.design_optimiser.service import main
+
+main()

@@ -1,0 +1,281 @@
+"""Design optimiser core: the outer loop of Algorithm 1.
+
+It owns the design distribution (a Gaussian mixture in mode gmm, the whole space in mode
+uniform, one design in mode fixed), the allocation of env slots to designs, and the
+schedule: every N_inner policy versions an outer iteration ends; past the warm start it
+updates the mixture on the episodes completed since the last update; every N_prune outer
+iterations (past the warm start, while more than one component lives) it evaluates every
+live component with N_eval fresh designs under the deterministic policy and prunes the
+worst fraction. Then it samples new designs for every slot.
+
+Pure: the service shell feeds it episodes and evaluation results and asks the questions
+below in order; it never waits or talks to the network itself.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from common.cases import CaseSpec, slot_seed
+from common.config import RunConfig
+from common.mixture import GaussianMixture
+from common.partition import assign_slots
+
+EVAL_STREAM = 2
+
+
+class OptimiserCore:
+    def __init__(self, config: RunConfig, case: CaseSpec):
+        self.config, self.case, self.space = config, case, case.design_space
+        self.mode = config.mode
+        self.np_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 1001]))
+        self.torch_gen = torch.Generator().manual_seed(config.seed * 7919 + 1002)
+        self.mixture: GaussianMixture | None = None
+        if self.mode == "gmm":
+            self.mixture = GaussianMixture(self.space, config.n_design, self.np_rng,
+                                           init_std_fraction=config.init_std_fraction, lr=config.design_lr,
+                                           steps_per_update=config.design_steps_per_update)
+        elif self.mode == "fixed":
+            self.fixed_design = self.space.parse(config.design)
+        self.allocation: dict | None = None
+        self.unclipped: np.ndarray | None = None  # the sampled designs of the current epoch, before clipping
+        self.epoch = -1
+        self.step = 0
+        self.version = 0
+        self.outer_iterations = 0
+        self.n_updates = 0
+        self.pending: list[dict] = []  # complete episodes since the last mixture update
+        self.seen: set[tuple[str, int, int]] = set()
+        self.episodes_total = 0
+        self.ranking: list[dict] = []
+        self.prune_events: list[dict] = []
+        self.recent = deque(maxlen=512)
+        self.last_update: dict = {}
+        self.eval_count = 0
+        self.evaluation: dict | None = None  # the request in flight and the results so far
+        self.final_report: dict | None = None
+        self.evaluating = False
+        self.finished = False
+
+    # --- episodes --------------------------------------------------------------------------
+    def add_episode(self, ep: dict) -> bool:
+        """Record a complete episode; False for a duplicate or one that cannot be charged."""
+        key = (ep["worker"], ep["slot"], ep["index"])
+        if key in self.seen:
+            return False
+        if ep["slot"] >= self.config.n_env or ep["design"].shape != (self.space.dim,):
+            raise ValueError(f"episode slot {ep['slot']} / design shape {ep['design'].shape} do not fit the run")
+        self.seen.add(key)
+        self.episodes_total += 1
+        self.recent.append({"design": ep["design"].tolist(), "return": ep["return"], "component": ep["component"],
+                            "epoch": ep["epoch"]})
+        if self.allocation is not None and ep["epoch"] == self.epoch:
+            self.pending.append(ep)
+        return True
+
+    # --- the schedule ----------------------------------------------------------------------
+    @property
+    def past_freeze(self) -> bool:
+        return self.step > self.config.freeze_steps
+
+    @property
+    def phase(self) -> str:
+        if self.finished:
+            return "finished"
+        if self.evaluating:
+            return "evaluating"
+        return "codesign" if self.past_freeze and self.mode == "gmm" else "freeze"
+
+    def needs_new_epoch(self, version: int) -> bool:
+        """An outer iteration ends every N_inner policy versions (the first allocation is epoch 0)."""
+        if self.allocation is None:
+            return True
+        if self.mode == "fixed":
+            return False
+        return version % self.config.n_inner == 0 and version > self.allocation["valid_from_version"]
+
+    def end_outer_iteration(self, step: int, version: int) -> dict:
+        """Update the mixture on the episodes of the iteration that just ended (past the warm start)."""
+        self.step, self.version = step, version
+        self.outer_iterations += 1
+        info = {"stepped": False, "reason": "warm start" if not self.past_freeze else None}
+        if self.mode == "gmm" and self.past_freeze:
+            eps = sorted(self.pending, key=lambda e: (e["slot"], e["index"]))  # arrival order must not matter
+            if eps:
+                slots = np.array([e["slot"] for e in eps])
+                comps = np.array([e["component"] for e in eps])
+                info = self.mixture.update(comps, self.unclipped[slots], np.array([e["return"] for e in eps]))
+            else:
+                info = {"stepped": False, "reason": "no complete episodes"}
+            if info.get("stepped"):
+                self.n_updates += 1
+        self.pending = []
+        self.last_update = info
+        return info
+
+    def prune_due(self) -> bool:
+        return (self.mode == "gmm" and self.past_freeze and self.mixture.n_live > 1
+                and self.outer_iterations % self.config.n_prune == 0)
+
+    def new_allocation(self, version: int) -> dict:
+        """Sample a design for every slot from its component (gmm), by LHS (uniform) or the fixed one."""
+        n = self.config.n_env
+        if self.mode == "gmm":
+            components = self.mixture.allocate(n).astype(np.int32)
+            unclipped, designs = self.mixture.sample(components, self.torch_gen)
+        elif self.mode == "uniform":
+            components = np.full(n, -1, np.int32)
+            designs = self.space.latin_hypercube(n, self.np_rng)
+            unclipped = designs
+        else:
+            components = np.full(n, -1, np.int32)
+            designs = np.repeat(self.fixed_design[None], n, axis=0)
+            unclipped = designs
+        self.epoch += 1
+        self.unclipped = unclipped
+        self.version = version
+        self.allocation = {"epoch": self.epoch, "valid_from_version": version, "n_env": n,
+                           "designs": designs.astype(np.float64), "components": components}
+        self.pending = []
+        return self.allocation
+
+    # --- evaluation ------------------------------------------------------------------------
+    def _eval_seeds(self, n: int) -> np.ndarray:
+        """Common random numbers: the j-th design of every candidate meets the same episode seed."""
+        return np.array([slot_seed(self.config.seed, j, EVAL_STREAM, self.eval_count) for j in range(n)], np.uint64)
+
+    def start_evaluation(self, workers: list[str], final: bool = False) -> dict:
+        """Build the evaluation request: N_eval fresh designs per live component (and, at the end,
+        each candidate's own mean design N_eval times), spread evenly over the live workers."""
+        n_eval = self.config.n_eval
+        groups: list[tuple[str, int, np.ndarray]] = []  # (what, component, designs)
+        if self.mode == "gmm":
+            for c in self.mixture.live_ids:
+                _, designs = self.mixture.sample(np.full(n_eval, c), self.torch_gen)
+                groups.append(("samples", c, designs))
+                if final:
+                    mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
+                    groups.append(("mean", c, np.repeat(mean[None], n_eval, axis=0)))
+        elif self.mode == "uniform":
+            for c, d in enumerate(self.space.latin_hypercube(self.config.n_design, self.np_rng)):
+                groups.append(("mean", c, np.repeat(d[None], n_eval, axis=0)))
+        else:
+            groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_eval, axis=0)))
+        designs = np.concatenate([g[2] for g in groups])
+        seeds = np.concatenate([self._eval_seeds(n_eval) for _ in groups])
+        self.eval_count += 1
+        request = {"request": self.eval_count, "version": self.version, "n_items": len(designs),
+                   "designs": designs, "seeds": seeds, "assignment": assign_slots(workers, len(designs))}
+        self.evaluation = {"request": request, "groups": groups, "final": final,
+                           "returns": np.full(len(designs), np.nan), "done": np.zeros(len(designs), bool)}
+        self.evaluating = True
+        return request
+
+    def add_eval_result(self, result: dict) -> bool:
+        ev = self.evaluation
+        if ev is None or result["request"] != ev["request"]["request"]:
+            return False
+        expected = ev["request"]["assignment"].get(result["worker"])
+        if expected is None or not np.array_equal(np.sort(result["items"]), expected):
+            raise ValueError(f"worker {result['worker']} returned items it was not assigned")
+        ev["returns"][result["items"]] = result["returns"]
+        ev["done"][result["items"]] = True
+        return True
+
+    @property
+    def evaluation_complete(self) -> bool:
+        return self.evaluation is not None and bool(self.evaluation["done"].all())
+
+    def missing_eval_workers(self) -> list[str]:
+        ev = self.evaluation
+        return sorted(w for w, items in ev["request"]["assignment"].items() if not ev["done"][items].all())
+
+    def _group_returns(self) -> list[tuple[str, int, np.ndarray, float]]:
+        ev, out, start = self.evaluation, [], 0
+        for what, c, designs in ev["groups"]:
+            out.append((what, c, designs, float(ev["returns"][start:start + len(designs)].mean())))
+            start += len(designs)
+        return out
+
+    def finish_prune_evaluation(self) -> list[int]:
+        """Rank the live components by evaluated mean return and prune the worst fraction."""
+        scores = {c: r for what, c, _, r in self._group_returns() if what == "samples"}
+        self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
+        pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
+        self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
+                                  "survivors": self.mixture.live_ids,
+                                  "eval_returns": {str(c): r for c, r in scores.items()}})
+        self.evaluation, self.evaluating = None, False
+        return pruned
+
+    def finish_final_evaluation(self) -> dict:
+        """The end-of-run report: live components with their evaluated returns and the best design."""
+        groups = self._group_returns()
+        names = self.space.names
+        components = []
+        if self.mode == "gmm":
+            comps = self.mixture.components()
+            for c in self.mixture.live_ids:
+                sample_r = next(r for w, k, _, r in groups if w == "samples" and k == c)
+                mean_r = next(r for w, k, _, r in groups if w == "mean" and k == c)
+                components.append({"id": c, "mean": dict(zip(names, comps[c]["mean"])), "cov": comps[c]["cov"],
+                                   "eval_return": sample_r, "mean_eval_return": mean_r})
+            candidates = [(dict(zip(names, self.space.clip(np.array(comps[c["id"]]["mean"])).tolist())),
+                           c["mean_eval_return"]) for c in components]
+        elif self.mode == "uniform":
+            candidates = [(dict(zip(names, d[0].tolist())), r) for _, _, d, r in groups]
+            centre = (self.space.lower + self.space.upper) / 2
+            components.append({"id": -1, "mean": dict(zip(names, centre.tolist())),
+                               "cov": np.diag(self.space.span**2 / 12).tolist(),
+                               "eval_return": float(np.mean([r for _, r in candidates])),
+                               "mean_eval_return": None})
+        else:
+            r = groups[0][3]
+            candidates = [(dict(zip(names, self.fixed_design.tolist())), r)]
+            components.append({"id": 0, "mean": candidates[0][0],
+                               "cov": np.zeros((self.space.dim, self.space.dim)).tolist(),
+                               "eval_return": r, "mean_eval_return": r})
+        best_design, best_return = max(candidates, key=lambda c: c[1])
+        self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return}
+        self.evaluation, self.evaluating, self.finished = None, False, True
+        return self.final_report
+
+    # --- what the monitor sees -------------------------------------------------------------
+    def distribution_state(self) -> dict:
+        if self.mode == "gmm":
+            components = self.mixture.components()
+        elif self.mode == "uniform":
+            centre = (self.space.lower + self.space.upper) / 2
+            cov = np.diag(self.space.span**2 / 12)
+            components = [{"id": -1, "live": True, "mean": centre.tolist(), "cov": cov.tolist(),
+                           "scale_tril": np.linalg.cholesky(cov).tolist(), "pruned_at": None}]
+        else:
+            zeros = np.zeros((self.space.dim, self.space.dim)).tolist()
+            components = [{"id": 0, "live": True, "mean": self.fixed_design.tolist(), "cov": zeros,
+                           "scale_tril": zeros, "pruned_at": None}]
+        recent, self.recent = list(self.recent), deque(maxlen=512)
+        return {
+            "step": self.step, "version": self.version, "epoch": max(self.epoch, 0), "phase": self.phase,
+            "mode": self.mode,
+            "space": {"names": list(self.space.names), "lower": self.space.lower.tolist(),
+                      "upper": self.space.upper.tolist(), "units": [p.unit for p in self.space.parameters]},
+            "components": components, "ranking": self.ranking, "prune_events": self.prune_events,
+            "recent_designs": recent, "n_updates": self.n_updates,
+        }
+
+    def n_live(self) -> int:
+        return self.mixture.n_live if self.mixture is not None else 1
+
+    # --- checkpoints -----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "mixture": self.mixture.state_dict() if self.mixture is not None else None,
+            "np_rng": self.np_rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
+            "allocation": self.allocation, "unclipped": self.unclipped, "epoch": self.epoch, "step": self.step,
+            "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
+            "pending": self.pending, "seen": sorted(self.seen), "episodes_total": self.episodes_total,
+            "ranking": self.ranking, "prune_events": self.prune_events, "eval_count": self.eval_count,
+        }

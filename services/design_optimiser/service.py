@@ -1,0 +1,204 @@
+"""Design optimiser service: the Zenoh shell around `OptimiserCore`.
+
+It answers the learner's allocation queries (first finishing the outer iteration: waiting
+for every episode the learner has seen, updating the mixture, evaluating and pruning when
+due), publishes the allocation and the full distribution state after every change, answers
+queries for that state so a late subscriber needs no history, and appends every published
+state to distribution.jsonl.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import messages
+from common.atomic_io import atomic_torch_save
+from common.cases import get_case
+from common.config import RunConfig
+from services.bus import Bus, Event
+from services.design_optimiser.core import OptimiserCore
+from services.runtime import ServiceError, StopFlag, load_config, pump_until, service_arguments, setup_logging
+
+log = logging.getLogger("coaegis.optimiser")
+
+
+class OptimiserService:
+    def __init__(self, config: RunConfig, bus: Bus, run_dir: Path):
+        self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
+        self.core = OptimiserCore(config, get_case(config.case))
+        self.workers: set[str] = set()
+        self.deferred: list[Event] = []
+        self.busy = False
+        self.last_state: bytes | None = None
+        self.exit_code: int | None = None
+        self.stop = StopFlag()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl = open(self.run_dir / "distribution.jsonl", "a")
+        keys = bus.keys
+        bus.subscribe(keys.episodes, "episode")
+        bus.subscribe(keys.eval_results, "eval_result")
+        bus.subscribe(keys.control, "control")
+        bus.subscribe_liveliness(keys.live_workers, "worker")
+        bus.queryable(keys.rpc_allocation, "allocation_request")
+        bus.queryable(keys.rpc_finish, "finish_request")
+        bus.queryable(keys.distribution, "distribution_query")
+        self.publish_state()
+        bus.declare_token(keys.live_optimiser)
+
+    # --- events ----------------------------------------------------------------------------
+    def handle(self, event: Event) -> None:
+        if event.type == "live":
+            worker = self.bus.keys.worker_from_key(event.key)
+            (self.workers.add if event.alive else self.workers.discard)(worker)
+            return
+        if event.type == "query":
+            if event.kind == "distribution_query":
+                self.reply_state(event)
+            elif self.busy:
+                self.deferred.append(event)
+            else:
+                self.answer(event)
+            return
+        msg = self.bus.decode(event)
+        if msg is None:
+            return
+        try:
+            if event.kind == "episode":
+                if not self.core.add_episode(msg):
+                    self.bus.count_reject("episode", "duplicate", f"episode {msg['slot']}/{msg['index']} seen before")
+            elif event.kind == "eval_result":
+                if not self.core.add_eval_result(msg):
+                    self.bus.count_reject("eval_result", "stale", f"result for request {msg['request']}")
+            elif event.kind == "control":
+                log.info("stop requested: %s", msg["reason"])
+                self.exit_code = 0
+        except ValueError as exc:
+            self.bus.count_reject(event.kind, "inconsistent", str(exc))
+
+    def answer(self, event: Event) -> None:
+        req = self.bus.decode(event, event.kind)
+        if req is None:
+            event.query.drop()
+            return
+        self.busy = True
+        try:
+            if event.kind == "allocation_request":
+                self.bus.reply(event.query, "allocation", self.allocation_for(req))
+            else:
+                self.bus.reply(event.query, "final_report", self.final_report(req))
+        finally:
+            self.busy = False
+        while self.deferred:  # a retried query that arrived while we were busy
+            self.answer(self.deferred.pop(0))
+
+    # --- the outer loop --------------------------------------------------------------------
+    def wait_for_episodes(self, count: int) -> None:
+        pump_until(self.bus, self.handle, lambda: self.core.episodes_total >= count, self.config.round_timeout_s,
+                   f"{count - self.core.episodes_total} episode summaries", self.stop)
+
+    def allocation_for(self, req: dict) -> dict:
+        core = self.core
+        if core.needs_new_epoch(req["version"]):
+            if core.allocation is not None:
+                self.wait_for_episodes(req["episodes"])
+                info = core.end_outer_iteration(req["step"], req["version"])
+                if info.get("stepped"):
+                    log.info("mixture update %d at step %d: loss %.4f over %d episodes", core.n_updates,
+                             req["step"], info["loss"], info["n_episodes"])
+                if core.prune_due():
+                    self.evaluate(final=False)
+                    pruned = core.finish_prune_evaluation()
+                    log.info("step %d: pruned components %s, %d live", req["step"], pruned, core.n_live())
+            else:
+                core.step, core.version = req["step"], req["version"]
+            allocation = core.new_allocation(req["version"])
+            self.bus.put(self.bus.keys.allocation, "allocation", allocation)
+            self.publish_state()
+            self.checkpoint()
+        return core.allocation
+
+    def final_report(self, req: dict) -> dict:
+        if self.core.final_report is None:
+            self.wait_for_episodes(req["episodes"])
+            self.core.step, self.core.version = req["step"], req["version"]
+            self.evaluate(final=True)
+            self.core.finish_final_evaluation()
+            self.publish_state()
+            self.checkpoint()
+        return self.core.final_report
+
+    def evaluate(self, final: bool) -> None:
+        pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
+                   "a live rollout worker to evaluate on", self.stop)
+        request = self.core.start_evaluation(sorted(self.workers), final=final)
+        self.publish_state()
+        payload = messages.encode("eval_request", request)
+        self.bus.put_bytes(self.bus.keys.eval_request, payload)
+
+        def check_lost() -> None:
+            lost = [w for w in self.core.missing_eval_workers() if w not in self.workers]
+            if lost:
+                raise ServiceError(f"rollout worker(s) {lost} lost during evaluation")
+            self.bus.put_bytes(self.bus.keys.eval_request, payload)
+
+        pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
+                   "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0)
+
+    # --- publishing ------------------------------------------------------------------------
+    def publish_state(self) -> None:
+        state = self.core.distribution_state()
+        self.last_state = messages.encode("distribution", state)
+        self.bus.put_bytes(self.bus.keys.distribution, self.last_state)
+        self.jsonl.write(json.dumps(state) + "\n")
+        self.jsonl.flush()
+
+    def reply_state(self, event: Event) -> None:
+        try:
+            event.query.reply(self.bus.keys.distribution, self.last_state)
+        finally:
+            event.query.drop()
+
+    def checkpoint(self) -> None:
+        atomic_torch_save(self.core.state_dict(), self.run_dir / "checkpoints" / "optimiser.pt")
+
+    def run(self) -> int:
+        while self.exit_code is None:
+            if self.stop.set:
+                return 0
+            event = self.bus.next_event(timeout=0.5)
+            if event is not None:
+                self.handle(event)
+        return self.exit_code
+
+    def close(self) -> None:
+        self.jsonl.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = service_arguments("coaegis design optimiser: owns the design mixture and the outer loop")
+    p.add_argument("--run-dir", required=True, help="where distribution.jsonl and checkpoints go")
+    args = p.parse_args(argv)
+    setup_logging("optimiser", args.log_level)
+    config = load_config(args)
+    torch.set_num_threads(1)
+    bus = Bus(args.run, args.connect, args.listen, args.zenoh_mode)
+    service = OptimiserService(config, bus, Path(args.run_dir))
+    try:
+        code = service.run()
+    except ServiceError as exc:
+        log.error("%s", exc)
+        code = 1
+    finally:
+        service.close()
+        bus.close()
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

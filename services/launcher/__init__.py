@@ -1,0 +1,1 @@
+"""Local launcher: the whole cluster as processes on one machine over Zenoh peers."""

@@ -1,0 +1,223 @@
+"""`coaegis run`: the whole cluster as separate OS processes on this machine.
+
+The design optimiser listens on a free loopback port; the learner and the rollout workers
+connect to it as Zenoh peers (no router, multicast scouting off). The launcher opens its own
+peer session only to draw the progress bar. It stops every child at the end, on Ctrl-C, and
+as soon as any child fails, naming which.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common import messages
+from common.atomic_io import atomic_write_text
+from common.config import RunConfig, to_toml
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """Children get SIGTERM if the launcher itself is killed, so no orphan keeps a run alive."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def new_run_id(config: RunConfig) -> str:
+    return f"{config.case}-{config.mode}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    log_file: object = field(default=None, repr=False)
+
+    def start(self, env: dict) -> None:
+        self.log_file = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(self.argv, stdout=self.log_file, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=_die_with_parent)
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+class Progress:
+    """A progress bar fed by the learner's metrics and the optimiser's distribution topic."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled = total, enabled
+        self.step, self.live, self.phase = 0, None, "starting"
+        self.values: dict = {}
+        self.bar = None
+        self.last_line = 0.0
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True)
+
+    def on_metrics(self, payload: bytes) -> None:
+        try:
+            msg = messages.decode("metrics", payload)
+        except messages.MessageError:
+            return
+        self.values = msg["values"]
+        if self.bar is not None:
+            self.bar.update(msg["step"] - self.step)
+        self.step = msg["step"]
+        self.refresh()
+
+    def on_distribution(self, payload: bytes) -> None:
+        try:
+            msg = messages.decode("distribution", payload)
+        except messages.MessageError:
+            return
+        self.live = sum(1 for c in msg["components"] if c.get("live", True))
+        self.phase = msg["phase"]
+        self.refresh()
+
+    def refresh(self) -> None:
+        ret = self.values.get("mean_return_100", float("nan"))
+        sps = self.values.get("steps_per_s", 0.0)
+        text = f"{sps:,.0f} steps/s | return {ret:.1f} | live components {self.live} | {self.phase}"
+        if self.bar is not None:
+            self.bar.set_postfix_str(text, refresh=True)
+        elif self.enabled and time.monotonic() - self.last_line > 5.0:
+            self.last_line = time.monotonic()
+            print(f"step {self.step:,}/{self.total:,} | {text}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_id: str | None = None,
+              progress: bool = True, startup_timeout: float = 120.0) -> int:
+    """Run a study with `workers` rollout workers; returns the exit code."""
+    import zenoh  # noqa: F401  (fail here, before any child starts, if Zenoh is missing)
+
+    from services.bus import zenoh_config
+
+    run_id = run_id or new_run_id(config)
+    run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    config_path = run_dir / "config.toml"
+    atomic_write_text(config_path, to_toml(config))
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    py = [sys.executable, "-m"]
+    common_args = ["--run", run_id, "--config", str(config_path)]
+    children = [Child("design-optimiser", py + ["services.design_optimiser", *common_args, "--listen", hub,
+                                                "--run-dir", str(run_dir)], run_dir / "logs" / "optimiser.log")]
+    children.append(Child("learner", py + ["services.learner", *common_args, "--connect", hub, "--run-dir",
+                                           str(run_dir), "--min-workers", str(workers), "--startup-timeout",
+                                           str(startup_timeout)], run_dir / "logs" / "learner.log"))
+    for i in range(workers):
+        children.append(Child(f"rollout-worker-{i}", py + ["services.rollout_worker", *common_args, "--connect", hub,
+                                                           "--worker-id", f"worker-{i:03d}"],
+                              run_dir / "logs" / f"worker-{i:03d}.log"))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    print(f"run {run_id}: {config.case} mode={config.mode} seed={config.seed} steps={config.total_steps:,} "
+          f"workers={workers}\nrun directory: {run_dir}", file=sys.stderr, flush=True)
+
+    interrupted = []
+    previous = signal.signal(signal.SIGINT, lambda s, f: interrupted.append(s))
+    previous_term = signal.signal(signal.SIGTERM, lambda s, f: interrupted.append(s))
+    bar = Progress(config.total_steps, progress)
+    session = None
+    code = 1
+    try:
+        children[0].start(env)
+        time.sleep(0.3)  # let the optimiser bind the hub port before peers dial it
+        for child in children[1:]:
+            child.start(env)
+        session = zenoh.open(zenoh_config(connect=[hub]))
+        from services.keys import Keys
+
+        keys = Keys(run_id)
+        subs = [session.declare_subscriber(keys.metrics, lambda s: bar.on_metrics(s.payload.to_bytes())),
+                session.declare_subscriber(keys.distribution, lambda s: bar.on_distribution(s.payload.to_bytes()))]
+        learner = children[1]
+        first_early = None
+        while True:
+            if interrupted:
+                print("\ninterrupted: stopping every process", file=sys.stderr)
+                code = 130
+                break
+            failed = [c for c in children if c.proc.poll() not in (None, 0)]
+            # Others exit 0 once the learner says stop; only one that does so long before the learner is wrong.
+            early = [c for c in children if c is not learner and c.proc.poll() == 0 and learner.proc.poll() is None]
+            if early and first_early is None:
+                first_early = time.monotonic()
+            if failed or (early and time.monotonic() - first_early > 10.0):
+                c = (failed or early)[0]
+                print(f"\nerror: {c.name} exited with code {c.proc.returncode} (log {c.log_path}):\n{c.tail()}",
+                      file=sys.stderr)
+                code = 1
+                break
+            if learner.proc.poll() == 0:
+                deadline = time.monotonic() + 20.0
+                while time.monotonic() < deadline and any(c.proc.poll() is None for c in children):
+                    time.sleep(0.1)
+                code = 0 if (run_dir / "summary.json").exists() else 1
+                break
+            time.sleep(0.1)
+        del subs
+    finally:
+        bar.close()
+        stop_children(children)
+        if session is not None:
+            session.close()
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
+    if code == 0:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        print(format_summary(summary), file=sys.stderr)
+    return code
+
+
+def stop_children(children: list[Child], grace_s: float = 10.0) -> None:
+    for c in children:
+        if c.proc is not None and c.proc.poll() is None:
+            c.proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+        if c.log_file is not None:
+            c.log_file.close()
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"finished {s['total_steps']:,} steps in {s['wall_time_s']:.1f} s ({s['steps_per_s']:,.0f} steps/s)",
+             f"best design {s['best_design']} -> evaluation return {s['best_eval_return']:.2f}"]
+    for c in s["final_components"]:
+        lines.append(f"  component {c['id']}: mean {c['mean']} eval return {c['eval_return']:.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""Learner service: PPO on batches gathered from rollout workers."""

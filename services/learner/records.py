@@ -1,0 +1,34 @@
+"""What the learner writes to the run directory each update: metrics.csv and TensorBoard events."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from tensorboardX import SummaryWriter
+
+
+class RunRecorder:
+    """Appends one metrics row per PPO update; the CSV columns are fixed by the first row."""
+
+    def __init__(self, run_dir: Path):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.csv_path = run_dir / "metrics.csv"
+        self._file = open(self.csv_path, "a", newline="")
+        self._writer: csv.DictWriter | None = None
+        self.tb = SummaryWriter(str(run_dir / "tb"))
+
+    def record(self, step: int, values: dict[str, float]) -> None:
+        row = {"step": step, **values}
+        if self._writer is None:
+            self._writer = csv.DictWriter(self._file, fieldnames=list(row), extrasaction="ignore")
+            if self._file.tell() == 0:
+                self._writer.writeheader()
+        self._writer.writerow(row)
+        self._file.flush()
+        for name, value in values.items():
+            self.tb.add_scalar(f"learner/{name}", value, step)
+
+    def close(self) -> None:
+        self._file.close()
+        self.tb.close()

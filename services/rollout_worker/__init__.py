@@ -1,0 +1,1 @@
+"""Rollout worker service: steps design-conditioned env slots with the current policy."""

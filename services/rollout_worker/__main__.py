@@ -1,0 +1,3 @@
+from services.rollout_worker.service import main
+
+main()

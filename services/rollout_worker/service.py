@@ -1,0 +1,132 @@
+"""Rollout worker service: the Zenoh shell around `WorkerCore`.
+
+It announces itself with a liveliness token (the learner assigns slots from those tokens),
+adopts each weights version, steps its slots for each round it is part of, and publishes the
+episode summaries and then the fragment. It runs its share of evaluation requests with the
+deterministic policy. A round or evaluation request that names weights not yet received is
+kept and run as soon as they arrive.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+
+import numpy as np
+import torch
+
+from common import messages
+from common.cases import get_case
+from common.config import RunConfig
+from services.bus import Bus, Event
+from services.keys import check_chunk
+from services.rollout_worker.core import WorkerCore
+from services.runtime import StopFlag, load_config, service_arguments, setup_logging
+
+log = logging.getLogger("coaegis.worker")
+
+
+class WorkerService:
+    def __init__(self, config: RunConfig, bus: Bus, worker_id: str):
+        self.bus, self.worker_id = bus, worker_id
+        self.core = WorkerCore(worker_id, config, get_case(config.case))
+        self.pending_round: dict | None = None
+        self.pending_eval: dict | None = None
+        self.learner_seen = False
+        self.exit_code: int | None = None
+        self.stop = StopFlag()
+        keys = bus.keys
+        bus.subscribe(keys.weights, "weights")
+        bus.subscribe(keys.round, "round")
+        bus.subscribe(keys.eval_request, "eval_request")
+        bus.subscribe(keys.control, "control")
+        bus.subscribe_liveliness(keys.live_learner, "learner")
+        bus.declare_token(keys.live_worker(worker_id))  # last: we are ready once others can see us
+
+    def handle(self, event: Event) -> None:
+        if event.type == "live":
+            if event.alive:
+                self.learner_seen = True
+            elif self.learner_seen:
+                log.error("the learner was lost; stopping")
+                self.exit_code = 1
+            return
+        msg = self.bus.decode(event)
+        if msg is None:
+            return
+        if event.kind == "weights":
+            try:
+                self.core.handle_weights(msg)
+            except ValueError as exc:
+                self.bus.count_reject("weights", "bad_shape", str(exc))
+                return
+        elif event.kind == "round":
+            self.pending_round = msg
+        elif event.kind == "eval_request":
+            if len(msg["assignment"].get(self.worker_id, [])):
+                self.pending_eval = msg
+        elif event.kind == "control":
+            log.info("stop requested: %s", msg["reason"])
+            self.exit_code = 0
+        self.try_work()
+
+    def try_work(self) -> None:
+        keys = self.bus.keys
+        if self.pending_round is not None:
+            version = self.pending_round["version"]
+            if version < self.core.policy_version and version != self.core.last_version:
+                self.pending_round = None  # superseded
+            elif version <= self.core.policy_version:
+                out = self.core.handle_round(self.pending_round)
+                self.pending_round = None
+                if out is not None:
+                    fragment, episodes = out
+                    for ep in episodes:
+                        self.bus.put(keys.episode(self.worker_id), "episode", ep)
+                    self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
+        if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
+            request, self.pending_eval = self.pending_eval, None
+            result = self.core.handle_eval(request)
+            if result is not None:
+                self.bus.put(keys.eval_result(self.worker_id), "eval_result", result)
+
+    def run(self) -> int:
+        while self.exit_code is None:
+            if self.stop.set:
+                return 0
+            event = self.bus.next_event(timeout=0.5)
+            if event is not None:
+                self.handle(event)
+        return self.exit_code
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = service_arguments("coaegis rollout worker: steps design-conditioned env slots")
+    p.add_argument("--worker-id", default=None, help="unique id (default: HOSTNAME-PID)")
+    args = p.parse_args(argv)
+    setup_logging("worker", args.log_level)
+    config = load_config(args)
+    worker_id = args.worker_id or default_worker_id()
+    try:
+        check_chunk(worker_id, "worker id")
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+    torch.set_num_threads(1)
+    np.seterr(all="ignore")  # unstable designs overflow before the divergence check ends them
+    bus = Bus(args.run, args.connect, args.listen, args.zenoh_mode)
+    try:
+        code = WorkerService(config, bus, worker_id).run()
+    finally:
+        bus.close()
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""What every service process shares: command-line options, logging, stop signals, waiting."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from typing import Callable
+
+from common.config import ConfigError, RunConfig, build_config
+from services.bus import Bus, Event
+
+log = logging.getLogger("coaegis")
+
+
+class ServiceError(RuntimeError):
+    """A service cannot go on (a timeout, a lost peer); the message says what happened."""
+
+
+def service_arguments(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--run", required=True, help="run id (one key chunk: A-Z a-z 0-9 _ . -)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (peer mode; repeatable)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    p.add_argument("--config", metavar="FILE", help="run configuration (TOML), e.g. a run directory's config.toml")
+    p.add_argument("--case", default="smd", help="case preset when no --config is given")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def load_config(args: argparse.Namespace) -> RunConfig:
+    try:
+        return build_config(args.case, file=args.config)
+    except ConfigError as exc:
+        sys.exit(f"error: {exc}")
+
+
+def setup_logging(name: str, level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr)
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT so main loops can finish what they hold and exit cleanly."""
+
+    def __init__(self) -> None:
+        self.set = False
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:  # noqa: ARG002
+        self.set = True
+
+
+def pump_until(bus: Bus, handle: Callable[[Event], None], done: Callable[[], bool], timeout: float,
+               what: str, stop: StopFlag, on_idle: Callable[[], None] | None = None, idle_every: float = 2.0) -> None:
+    """Drain the inbox into `handle` until `done()`; raise ServiceError after `timeout` seconds.
+    `on_idle` runs every `idle_every` seconds while waiting (e.g. to re-send a request)."""
+    deadline = time.monotonic() + timeout
+    next_idle = time.monotonic() + idle_every
+    while not done():
+        if stop.set:
+            raise ServiceError(f"stopped by signal while waiting for {what}")
+        now = time.monotonic()
+        if now > deadline:
+            raise ServiceError(f"timed out after {timeout:.0f} s waiting for {what}")
+        if on_idle is not None and now >= next_idle:
+            on_idle()
+            next_idle = now + idle_every
+        event = bus.next_event(timeout=0.05)
+        if event is not None:
+            handle(event)
