@@ -11,7 +11,8 @@ Nothing here knows about processes or transport: a learner service feeds `PPOLea
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import copy
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -360,7 +361,8 @@ class PPOLearner:
 
     # --- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {
+        """A detached snapshot (deep copies: torch's state dicts alias the live tensors)."""
+        return copy.deepcopy({
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "minibatch_generator": self.minibatch_generator.get_state(),
@@ -368,7 +370,7 @@ class PPOLearner:
             "return_rms": self.return_rms.state(),
             "discounted_returns": self.discounted_returns.copy(),
             "num_updates": self.num_updates,
-        }
+        })
 
     def load_state_dict(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])

@@ -109,13 +109,13 @@ class WorkerCore:
         episode_returns: list[float] = []
         episodes: list[dict] = []
         for t in range(T):
-            actions, logprobs, values = self.policy.act(self.obs, designs_norm, noise[t])
+            actions, logprobs, values = self._act(self.obs, designs_norm, noise[t])
             buf_obs[t], buf_actions[t], buf_logprobs[t], buf_values[t] = self.obs, actions, logprobs, values
             next_obs, rewards, terminated, truncated, final_obs = self.sim.step(np.clip(actions, -1.0, 1.0))
             buf_rewards[t], buf_term[t], buf_trunc[t] = rewards, terminated, truncated
             if truncated.any():  # time limit: bootstrap from where the episode would have continued
                 cut = np.flatnonzero(truncated & ~terminated)
-                buf_bootstrap[t, cut] = self.policy.value(final_obs[cut], designs_norm[cut])
+                buf_bootstrap[t, cut] = self._value(final_obs, designs_norm)[cut]
             self.episode_return += rewards
             self.episode_length += 1
             for i in np.flatnonzero(terminated | truncated):
@@ -135,10 +135,25 @@ class WorkerCore:
             "slots": self.slots, "designs": designs_norm, "obs": buf_obs, "actions": buf_actions,
             "logprobs": buf_logprobs, "rewards": buf_rewards, "terminations": buf_term, "truncations": buf_trunc,
             "values": buf_values, "bootstrap_values": buf_bootstrap,
-            "last_values": self.policy.value(self.obs, designs_norm).astype(np.float32),
+            "last_values": self._value(self.obs, designs_norm).astype(np.float32),
             "episode_returns": np.array(episode_returns, np.float64),
         }
         return fragment, episodes
+
+    # Network passes are padded to all n_env slots, each at its global index: the batch then has
+    # the same shape on every worker, so a slot's floats do not depend on how many workers share
+    # the run (a matrix product's rounding can depend on its row count).
+    def _pad(self, rows: np.ndarray) -> np.ndarray:
+        full = np.zeros((self.config.n_env, *rows.shape[1:]), rows.dtype)
+        full[self.slots] = rows
+        return full
+
+    def _act(self, obs, designs_norm, noise):
+        a, lp, v = self.policy.act(self._pad(obs), self._pad(designs_norm), self._pad(noise))
+        return a[self.slots], lp[self.slots], v[self.slots]
+
+    def _value(self, obs, designs_norm):
+        return self.policy.value(self._pad(obs), self._pad(designs_norm))[self.slots]
 
     # --- evaluation ------------------------------------------------------------------------
     def handle_eval(self, request: dict) -> dict | None:
@@ -148,16 +163,27 @@ class WorkerCore:
         items = request["assignment"].get(self.worker_id)
         if items is None or len(items) == 0 or self.policy_version != request["version"]:
             return None  # not ours, or our weights are not that version yet (the caller retries)
-        returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items], request["seeds"][items])
+        returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items], request["seeds"][items],
+                                            rows=items, n_rows=len(request["designs"]))
         result = {"request": request["request"], "worker": self.worker_id, "n_items": len(items),
                   "items": items.astype(np.int32), "returns": returns, "lengths": lengths}
         self.eval_cache = {request["request"]: result}
         return result
 
 
-def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds: np.ndarray):
-    """One deterministic episode per (design, seed); returns (returns, lengths)."""
+def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds: np.ndarray,
+                     rows: np.ndarray | None = None, n_rows: int | None = None):
+    """One deterministic episode per (design, seed); returns (returns, lengths). With `rows`, the
+    network sees a batch of `n_rows` with these designs at those rows (see WorkerCore._pad)."""
     k = len(designs)
+    rows = np.arange(k) if rows is None else rows
+    n_rows = k if n_rows is None else n_rows
+
+    def pad(x):
+        full = np.zeros((n_rows, *x.shape[1:]), x.dtype)
+        full[rows] = x
+        return full
+
     sim = case.make_batch(k, [int(s) for s in seeds])
     idx = np.arange(k)
     sim.set_designs(idx, designs)
@@ -166,7 +192,7 @@ def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds:
     returns, lengths = np.zeros(k), np.zeros(k, np.int32)
     running = np.ones(k, bool)
     for _ in range(case.episode_steps):
-        actions, _, _ = policy.act(obs, designs_norm, None)
+        actions = policy.act(pad(obs), pad(designs_norm), None)[0][rows]
         obs, rewards, terminated, truncated, _ = sim.step(np.clip(actions, -1.0, 1.0))
         returns += np.where(running, rewards, 0.0)
         lengths += running

@@ -1,0 +1,161 @@
+"""End to end: `coaegis run smd` as separate processes talking over Zenoh on loopback."""
+
+import csv
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+# A shortened study that still passes through the warm start, mixture updates and two prunes:
+# rounds of 8 slots x 256 steps (one full episode per slot per round), an outer iteration per
+# round, warm start of one round, evaluation and pruning every second outer iteration.
+SHORT = ["--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1",
+         "--set", "n_prune=2", "--set", "n_eval=4", "--set", "checkpoint_every=3", "--total-steps", "16384"]
+VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
+
+
+def coaegis(*args, timeout=180, **kwargs):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def run_short(run_dir: Path, workers: int = 2, seed: int = 0, extra=()):
+    result = coaegis("run", "smd", "--workers", str(workers), "--seed", str(seed), "--run-dir", str(run_dir),
+                     "--no-progress", *SHORT, *extra)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def tensorboard_tags(tb_dir: Path) -> set[str]:
+    """Read scalar tags from TFRecord event files (length, crc, Event proto, crc)."""
+    from tensorboardX.proto import event_pb2
+
+    tags = set()
+    for path in tb_dir.glob("events.out.tfevents.*"):
+        data = path.read_bytes()
+        pos = 0
+        while pos < len(data):
+            (length,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + length])
+            tags.update(v.tag for v in event.summary.value)
+            pos += 12 + length + 4
+    return tags
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "short"
+    return run_dir, run_short(run_dir)
+
+
+def test_run_directory_holds_everything(short_run):
+    run_dir, summary = short_run
+    for key in ("case", "mode", "seed", "total_steps", "wall_time_s", "steps_per_s", "final_components",
+                "best_design", "best_eval_return"):
+        assert key in summary
+    assert summary["case"] == "smd" and summary["mode"] == "gmm" and summary["total_steps"] == 16384
+    assert set(summary["best_design"]) == {"k", "c"}
+    for comp in summary["final_components"]:
+        assert set(comp["mean"]) == {"k", "c"} and len(comp["cov"]) == 2 and "eval_return" in comp
+    assert (run_dir / "config.toml").read_text().count("n_env = 8") == 1
+    rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
+    assert len(rows) == 8 and int(rows[-1]["step"]) == 16384
+    for column in ("policy_loss", "value_loss", "approx_kl", "clip_fraction", "explained_variance", "steps_per_s",
+                   "mean_return_100"):
+        assert column in rows[0]
+    assert {"learner/policy_loss", "learner/approx_kl", "learner/steps_per_s"} <= tensorboard_tags(run_dir / "tb")
+    assert (run_dir / "checkpoints" / "learner.pt").stat().st_size > 0
+    assert (run_dir / "checkpoints" / "optimiser.pt").stat().st_size > 0
+    assert not list((run_dir / "checkpoints").glob("*.tmp"))
+
+
+def test_schedule_passes_freeze_updates_and_prunes(short_run):
+    run_dir, summary = short_run
+    states = [json.loads(line) for line in open(run_dir / "distribution.jsonl")]
+    live_counts = [sum(c["live"] for c in s["components"]) for s in states]
+    assert live_counts[0] == 4 and live_counts[-1] < 4, live_counts
+    assert states[0]["phase"] == "freeze" and "codesign" in {s["phase"] for s in states}
+    assert "evaluating" in {s["phase"] for s in states} and states[-1]["phase"] == "finished"
+    assert states[-1]["n_updates"] >= 3
+    events = states[-1]["prune_events"]
+    assert len(events) >= 1 and all(len(e["pruned"]) >= 1 for e in events)
+    assert len(summary["final_components"]) == live_counts[-1]
+    # The mixture moved: some surviving mean differs from where LHS put it.
+    first = {c["id"]: c["mean"] for c in states[0]["components"]}
+    last = {c["id"]: c["mean"] for c in states[-1]["components"] if c["live"]}
+    assert any(first[k] != v for k, v in last.items())
+
+
+def test_same_seed_same_summary_for_any_worker_count(short_run, tmp_path):
+    _, reference = short_run
+    one_worker = run_short(tmp_path / "w1", workers=1)
+    strip = lambda s: {k: v for k, v in s.items() if k not in VOLATILE | {"workers"}}  # noqa: E731
+    assert strip(one_worker) == strip(reference)
+    other_seed = run_short(tmp_path / "s1", workers=2, seed=1)
+    assert strip(other_seed) != strip(reference)
+
+
+def test_bad_config_names_the_field_and_starts_nothing(tmp_path):
+    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--set", "n_envs=3")
+    assert result.returncode == 2 and "n_envs: unknown field" in result.stderr
+    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--set", "n_env=three")
+    assert result.returncode == 2 and "n_env: expected int" in result.stderr
+    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--total-steps", "1000")
+    assert result.returncode == 2 and "total_steps: must be a multiple of n_env=16" in result.stderr
+    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--mode", "fixed", "--design", "k=3,c=0")
+    assert result.returncode == 2 and "'k': value 3 outside [-1, 1]" in result.stderr
+    assert not (tmp_path / "bad").exists()
+
+
+def children_of(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(p) for p in path.read_text().split()] if path.exists() else []
+
+
+def alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in status
+
+
+def start_long_run(run_dir: Path):
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--workers", "2", "--run-dir",
+                             str(run_dir), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 60
+    while not (run_dir / "metrics.csv").exists() or (run_dir / "metrics.csv").stat().st_size == 0:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "the run never started"
+        time.sleep(0.2)
+    kids = children_of(proc.pid)
+    assert len(kids) == 4  # optimiser, learner, two workers
+    return proc, kids
+
+
+def test_sigint_stops_every_child(tmp_path):
+    proc, kids = start_long_run(tmp_path / "interrupted")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err[-2000:]
+    deadline = time.monotonic() + 10
+    while any(alive(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [k for k in kids if alive(k)]
+
+
+def test_a_dead_worker_fails_the_run_and_says_which(tmp_path):
+    proc, kids = start_long_run(tmp_path / "killed")
+    worker = next(k for k in kids if "worker-001" in Path(f"/proc/{k}/cmdline").read_text())
+    os.kill(worker, signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert "rollout-worker-1 exited with code -9" in err
+    assert not [k for k in kids if alive(k)]
