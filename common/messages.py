@@ -194,6 +194,8 @@ def _decode_fragment(m: dict) -> dict:
         "bootstrap_values": unpack_array(m.get("bootstrap_values"), "bootstrap_values", "float32", (T, n)),
         "last_values": unpack_array(m.get("last_values"), "last_values", "float32", (n,)),
         "episode_returns": unpack_array(m.get("episode_returns"), "episode_returns", "float64", (None,)),
+        "sim_s": _float(m, "sim_s"),  # the worker's time in the simulator and in the policy this round
+        "policy_s": _float(m, "policy_s"),
     }
     if (np.abs(out["designs"]) > 1.0 + 1e-6).any():
         raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
@@ -330,7 +332,7 @@ def encode(kind: str, fields: dict) -> bytes:
         raise ValueError(f"unknown message kind {kind!r}")
     wire = {"schema": kind, "v": SCHEMA_VERSION, **_to_wire(fields)}
     payload = msgpack.packb(wire, use_bin_type=True)
-    DECODERS[kind](msgpack.unpackb(payload, raw=False, strict_map_key=False))
+    decode(kind, payload)  # the receivers' full check: size, schema header (fields may not override it), fields
     return payload
 
 
@@ -346,7 +348,7 @@ def decode(kind: str, payload: bytes) -> dict:
         raise MessageError("bad_type", "top level is not a map")
     if raw.get("schema") != kind:
         raise MessageError("wrong_schema", f"schema {raw.get('schema')!r}, expected {kind!r}")
-    if raw.get("v") != SCHEMA_VERSION:
+    if type(raw.get("v")) is not int or raw["v"] != SCHEMA_VERSION:  # True == 1 == 1.0 in Python
         raise MessageError("wrong_version", f"schema version {raw.get('v')!r}, expected {SCHEMA_VERSION}")
     try:
         return DECODERS[kind](raw)

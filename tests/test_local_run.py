@@ -93,10 +93,12 @@ def test_schedule_passes_freeze_updates_and_prunes(short_run):
 
 
 def test_same_seed_same_summary_for_any_worker_count(short_run, tmp_path):
+    """2 workers (4 + 4 slots) and 3 workers (3 + 3 + 2, a count that does not divide n_env)
+    give bit-identical results; another seed does not."""
     _, reference = short_run
-    one_worker = run_short(tmp_path / "w1", workers=1)
+    three_workers = run_short(tmp_path / "w3", workers=3)
     strip = lambda s: {k: v for k, v in s.items() if k not in VOLATILE | {"workers"}}  # noqa: E731
-    assert strip(one_worker) == strip(reference)
+    assert strip(three_workers) == strip(reference)
     other_seed = run_short(tmp_path / "s1", workers=2, seed=1)
     assert strip(other_seed) != strip(reference)
 

@@ -120,6 +120,8 @@ class LearnerCore:
             "mean_return_round": float(np.mean(round_returns)) if round_returns else float("nan"),
             "mean_return_100": float(np.mean(self.recent_returns)) if self.recent_returns else float("nan"),
             "mean_reward": float(batch.rewards.mean()),
+            "worker_sim_s": float(sum(f["sim_s"] for f in frags)),
+            "worker_policy_s": float(sum(f["policy_s"] for f in frags)),
             "steps_per_s": self.step / elapsed,
             "wall_time_s": elapsed,
         }

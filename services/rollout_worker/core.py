@@ -7,6 +7,8 @@ the fragment, episode and evaluation-result messages to publish. The Zenoh shell
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from common.cases import CaseSpec, slot_seed
@@ -108,10 +110,15 @@ class WorkerCore:
         buf_bootstrap = np.zeros((T, n), np.float32)
         episode_returns: list[float] = []
         episodes: list[dict] = []
+        policy_s = sim_s = 0.0
         for t in range(T):
+            t0 = time.perf_counter()
             actions, logprobs, values = self._act(self.obs, designs_norm, noise[t])
+            t1 = time.perf_counter()
             buf_obs[t], buf_actions[t], buf_logprobs[t], buf_values[t] = self.obs, actions, logprobs, values
             next_obs, rewards, terminated, truncated, final_obs = self.sim.step(np.clip(actions, -1.0, 1.0))
+            t2 = time.perf_counter()
+            policy_s, sim_s = policy_s + (t1 - t0), sim_s + (t2 - t1)
             buf_rewards[t], buf_term[t], buf_trunc[t] = rewards, terminated, truncated
             if truncated.any():  # time limit: bootstrap from where the episode would have continued
                 cut = np.flatnonzero(truncated & ~terminated)
@@ -137,6 +144,7 @@ class WorkerCore:
             "values": buf_values, "bootstrap_values": buf_bootstrap,
             "last_values": self._value(self.obs, designs_norm).astype(np.float32),
             "episode_returns": np.array(episode_returns, np.float64),
+            "sim_s": sim_s, "policy_s": policy_s,
         }
         return fragment, episodes
 

@@ -1,0 +1,151 @@
+"""The services' pure cores driven directly, without a network."""
+
+import numpy as np
+import pytest
+
+from common.cases import get_case
+from common.config import build_config
+from common.partition import assign_slots
+from services.design_optimiser.core import OptimiserCore
+from services.learner.core import FragmentRejected, LearnerCore
+from services.rollout_worker.core import WorkerCore
+
+TARGET = np.array([0.6, -0.7])
+
+
+def synthetic_return(design):
+    return -100.0 * float(np.sum((np.asarray(design) - TARGET) ** 2))
+
+
+def drive_schedule(config):
+    """Run the optimiser through a whole study with synthetic episodes; returns what happened."""
+    core = OptimiserCore(config, get_case("smd"))
+    prunes, updates = [], []
+    for version in range(config.num_rounds):
+        step = version * config.steps_per_round
+        if core.needs_new_epoch(version):
+            if core.allocation is not None:
+                for slot, design in enumerate(core.allocation["designs"]):
+                    core.add_episode({"worker": "w", "slot": slot, "index": version, "epoch": core.epoch,
+                                      "version": version, "component": int(core.allocation["components"][slot]),
+                                      "design": design, "return": synthetic_return(design), "length": 256})
+                if core.end_outer_iteration(step, version).get("stepped"):
+                    updates.append(step)
+                if core.prune_due():
+                    request = core.start_evaluation(["w"])
+                    returns = np.array([synthetic_return(d) for d in request["designs"]])
+                    core.add_eval_result({"request": request["request"], "worker": "w",
+                                          "items": np.arange(len(returns), dtype=np.int32), "returns": returns,
+                                          "lengths": np.full(len(returns), 256, np.int32)})
+                    assert core.evaluation_complete
+                    core.finish_prune_evaluation()
+                    prunes.append((step, core.mixture.n_live))
+            core.new_allocation(version)
+    return core, prunes, updates
+
+
+def test_paper_schedule_prunes_where_the_paper_shows_it():
+    """SMD preset: evaluation-and-prune stages at steps 61 440, 122 880 and 184 320 (the paper's
+    figures show the stages at 61 440 and 184 320), halving 8 -> 4 -> 2 -> 1 components."""
+    config = build_config("smd")
+    core, prunes, updates = drive_schedule(config)
+    assert prunes == [(61_440, 4), (122_880, 2), (184_320, 1)]
+    assert updates[0] == 49_152  # first outer iteration ending after step > N_freeze N_step N_env = 40 960
+    assert all(u > config.freeze_steps for u in updates)
+    assert len(updates) == len(range(12, config.num_rounds, 3))
+    # The survivor is the component nearest the synthetic optimum.
+    survivor = core.mixture.components()[core.mixture.live_ids[0]]
+    assert np.linalg.norm(np.array(survivor["mean"]) - TARGET) < 0.5
+
+
+def test_uniform_and_fixed_modes_never_update_or_prune():
+    uniform, prunes, updates = drive_schedule(build_config("smd", overrides={"mode": "uniform"}))
+    assert prunes == [] and updates == [] and uniform.epoch == build_config("smd").num_rounds // 3
+    fixed, prunes, updates = drive_schedule(build_config("smd", overrides={"mode": "fixed", "design": "k=0.5,c=-0.2"}))
+    assert prunes == [] and updates == [] and fixed.epoch == 0
+    np.testing.assert_array_equal(fixed.allocation["designs"], np.tile([0.5, -0.2], (16, 1)))
+
+
+def test_allocated_designs_stay_inside_bounds_and_follow_components():
+    core = OptimiserCore(build_config("smd"), get_case("smd"))
+    alloc = core.new_allocation(0)
+    assert np.all(np.abs(alloc["designs"]) <= 1.0)
+    assert np.bincount(alloc["components"]).tolist() == [2] * 8
+
+
+@pytest.mark.parametrize("workers,n", [(["a"], 16), (["b", "a", "c"], 16), (["a", "b"], 3), (list("abcde"), 3)])
+def test_slot_assignment_covers_every_slot_once(workers, n):
+    out = assign_slots(workers, n)
+    slots = np.concatenate(list(out.values()))
+    assert sorted(slots.tolist()) == list(range(n))
+    sizes = [len(v) for v in out.values()]
+    assert max(sizes) - min(sizes) <= 1 and list(out) == sorted(workers)[:n]
+
+
+def small_config():
+    return build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 2})
+
+
+def one_round(workers):
+    config, case = small_config(), get_case("smd")
+    learner = LearnerCore(config, case)
+    optimiser = OptimiserCore(config, case)
+    weights = learner.weights_message()
+    plan = learner.plan_round(workers, optimiser.new_allocation(0))
+    outputs = {}
+    for w in workers:
+        core = WorkerCore(w, config, case)
+        core.handle_weights(weights)
+        outputs[w] = core.handle_round(plan)
+    return learner, outputs
+
+
+def test_learner_batch_does_not_depend_on_the_worker_split():
+    a, out_a = one_round(["w1"])
+    b, out_b = one_round(["w1", "w2", "w3"])
+    for learner, outs in ((a, out_a), (b, out_b)):
+        for fragment, _ in outs.values():
+            learner.add_fragment(fragment)
+        assert learner.round_complete
+    stats_a, stats_b = a.update(), b.update()
+    for key in ("policy_loss", "value_loss", "approx_kl", "mean_reward"):
+        assert stats_a[key] == stats_b[key], key
+
+
+def test_learner_rejects_fragments_that_do_not_belong_to_the_round():
+    learner, outs = one_round(["w1", "w2"])
+    fragment = outs["w1"][0]
+    with pytest.raises(FragmentRejected, match="stale_version"):
+        learner.add_fragment({**fragment, "version": -1})
+    with pytest.raises(FragmentRejected, match="future_version"):
+        learner.add_fragment({**fragment, "version": 5})
+    with pytest.raises(FragmentRejected, match="wrong_slots"):
+        learner.add_fragment({**fragment, "slots": outs["w2"][0]["slots"]})
+    with pytest.raises(FragmentRejected, match="wrong_slots"):
+        learner.add_fragment({**fragment, "worker": "intruder"})
+    with pytest.raises(FragmentRejected, match="wrong_epoch"):
+        learner.add_fragment({**fragment, "epoch": 3})
+    learner.add_fragment(fragment)
+    with pytest.raises(FragmentRejected, match="duplicate"):
+        learner.add_fragment(fragment)
+    assert not learner.round_complete
+    learner.add_fragment(outs["w2"][0])
+    assert learner.round_complete
+
+
+def test_worker_resets_slots_at_a_design_change_and_drops_the_cut_episode():
+    config, case = small_config(), get_case("smd")
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    worker = WorkerCore("w", config, case)
+    worker.handle_weights(learner.weights_message())
+    first = optimiser.new_allocation(0)
+    _, episodes = worker.handle_round(learner.plan_round(["w"], first))
+    assert episodes == []  # 16 steps of a 256-step episode: nothing completed yet
+    assert np.all(worker.episode_length == 16)
+    second = optimiser.new_allocation(1)
+    plan = learner.plan_round(["w"], second)
+    plan["version"] = 1
+    worker.policy_version = 1
+    worker.handle_round(plan)
+    assert np.all(worker.episode_length == 16)  # every slot restarted with its new design
+    np.testing.assert_array_equal(worker.designs, second["designs"])
