@@ -117,7 +117,8 @@ class DesignSpace:
         """``x`` as float64 with trailing axis ``dim`` (any leading shape)."""
         array = np.asarray(x, dtype=np.float64)
         if array.ndim == 0 or array.shape[-1] != self.dim:
-            raise ValueError(f"{what} must have trailing dimension {self.dim} ({', '.join(self.names)}), got shape {array.shape}")
+            raise ValueError(f"{what} must have trailing dimension {self.dim} ({', '.join(self.names)}), "
+                             f"got shape {array.shape}")
         return array
 
     # --------------------------------------------------------- coordinate maps

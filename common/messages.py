@@ -152,6 +152,9 @@ def _decode_round(m: dict) -> dict:
         if ids.size and ids.max() >= allocation["n_env"]:
             raise MessageError("out_of_range", f"assignment: slot {ids.max()} beyond n_env={allocation['n_env']}")
         assignment[worker] = ids
+    assigned = np.concatenate(list(assignment.values())) if assignment else np.zeros(0, np.int32)
+    if len(np.unique(assigned)) != assigned.size:
+        raise MessageError("out_of_range", "assignment: a slot is assigned to more than one worker")
     return {
         "version": _int(m, "version"),
         "n_steps": _int(m, "n_steps", 1, 1_000_000),
@@ -201,7 +204,8 @@ def _decode_fragment(m: dict) -> dict:
         raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
     n_done = int((out["terminations"] | out["truncations"]).sum())
     if out["episode_returns"].size != n_done:
-        raise MessageError("bad_shape", f"episode_returns: {out['episode_returns'].size} entries for {n_done} episode ends")
+        raise MessageError("bad_shape",
+                           f"episode_returns: {out['episode_returns'].size} entries for {n_done} episode ends")
     return out
 
 

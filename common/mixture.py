@@ -178,7 +178,8 @@ class GaussianMixture:
             raise ValueError(f"normalised Cholesky diagonal {np.diag(chol)} must exceed min_std={self.min_std:g}")
 
         chol_t = torch.as_tensor(chol, dtype=DTYPE)
-        raw = torch.tril(chol_t, diagonal=-1) + torch.diag_embed(_softplus_inverse(torch.diagonal(chol_t) - self.min_std))
+        raw_diag = _softplus_inverse(torch.diagonal(chol_t) - self.min_std)
+        raw = torch.tril(chol_t, diagonal=-1) + torch.diag_embed(raw_diag)
         with torch.no_grad():
             self._loc[k].copy_(torch.as_tensor(self.space.normalise(mean)))
             self._raw[k].copy_(raw)

@@ -26,12 +26,15 @@ log = logging.getLogger("coaegis.bus")
 
 
 def zenoh_config(connect: list[str] | None = None, listen: list[str] | None = None, mode: str = "peer",
-                 lease_ms: int = 10_000) -> zenoh.Config:
+                 lease_ms: int = 10_000, base_file: str | None = None) -> zenoh.Config:
     """Peer or client config with multicast scouting off: peers find each other through the
-    endpoints they are given (and gossip), never by shouting on the local network."""
+    endpoints they are given (and gossip), never by shouting on the local network.
+
+    `base_file` is a Zenoh JSON5 config (e.g. a deployment's TLS and user/password settings);
+    the mode, endpoints, scouting and lease given here are applied on top of it."""
     if mode not in ("peer", "client"):
         raise ValueError(f"zenoh mode must be peer or client, got {mode!r}")
-    conf = zenoh.Config()
+    conf = zenoh.Config.from_file(base_file) if base_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
@@ -71,9 +74,9 @@ class Bus:
     """One Zenoh session of one service of one run."""
 
     def __init__(self, run_id: str, connect: list[str] | None = None, listen: list[str] | None = None,
-                 mode: str = "peer", inbox_size: int = 4096):
+                 mode: str = "peer", inbox_size: int = 4096, config_file: str | None = None):
         self.keys = Keys(run_id)
-        self.session = zenoh.open(zenoh_config(connect, listen, mode))
+        self.session = zenoh.open(zenoh_config(connect, listen, mode, base_file=config_file))
         self.inbox: queue.Queue[Event] = queue.Queue(maxsize=inbox_size)
         self.rejected: Counter[tuple[str, str]] = Counter()
         self._warn = RateLimitedLog()
@@ -124,11 +127,14 @@ class Bus:
                                     f"[{self.rejected[(topic, reason)]} so far]")
 
     # --- outbound --------------------------------------------------------------------------
-    def put(self, key: str, kind: str, fields: dict) -> None:
-        self.session.put(key, messages.encode(kind, fields), congestion_control=zenoh.CongestionControl.BLOCK)
+    def put(self, key: str, kind: str, fields: dict, droppable: bool = False) -> None:
+        self.put_bytes(key, messages.encode(kind, fields), droppable)
 
-    def put_bytes(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    def put_bytes(self, key: str, payload: bytes, droppable: bool = False) -> None:
+        """Run traffic blocks under congestion (it must arrive); `droppable` traffic for observers
+        (metrics, distribution states) is dropped instead, so a stalled monitor cannot stall a run."""
+        congestion = zenoh.CongestionControl.DROP if droppable else zenoh.CongestionControl.BLOCK
+        self.session.put(key, payload, congestion_control=congestion)
 
     def reply(self, query: zenoh.Query, kind: str, fields: dict) -> None:
         try:

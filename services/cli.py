@@ -8,10 +8,16 @@ import sys
 
 from common.config import MODES, ConfigError, build_config
 
+# command -> (module whose main(argv) runs it, one-line help)
 SERVICES = {
-    "worker": "services.rollout_worker.service",
-    "learner": "services.learner.service",
-    "optimiser": "services.design_optimiser.service",
+    "worker": ("services.rollout_worker.service", "start a rollout worker of a distributed run"),
+    "learner": ("services.learner.service", "start the learner of a distributed run"),
+    "optimiser": ("services.design_optimiser.service", "start the design optimiser of a distributed run"),
+    "monitor": ("services.monitor.cli", "watch a run's design distribution live (web dashboard or terminal)"),
+    "report": ("services.report.cli", "write paper-style figures of finished runs"),
+    "analyse": ("services.analysis_cli", "critical-speed analysis of a design (pitch-plunge-flap)"),
+    "router": ("services.router.cli", "run a Zenoh router for a multi-machine cluster"),
+    "certs": ("services.router.certs", "generate a development CA, per-role certificates and passwords"),
 }
 
 
@@ -34,7 +40,8 @@ def parse_set(items: list[str]) -> dict:
 def cmd_run(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="coaegis run", description="run a co-design study on this machine")
     p.add_argument("case", help="case study: smd, ppf or glider")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="rollout worker processes (default: one per core)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="rollout worker processes (default: one per core)")
     p.add_argument("--seed", type=int)
     p.add_argument("--mode", choices=MODES)
     p.add_argument("--design", help="the design for --mode fixed, e.g. k=0.5,c=-0.2")
@@ -72,11 +79,10 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = ["run", *SERVICES]
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: coaegis {" + ",".join(commands) + "} ...\n\n"
-              "  run CASE     run a co-design study locally (optimiser, learner, workers as processes)\n"
-              "  worker       start a rollout worker of a distributed run\n"
-              "  learner      start the learner of a distributed run\n"
-              "  optimiser    start the design optimiser of a distributed run\n")
+        lines = ["usage: coaegis {" + ",".join(commands) + "} ...", "",
+                 "  run CASE     run a co-design study locally (optimiser, learner, workers as processes)"]
+        lines += [f"  {name:<12} {help_text}" for name, (_, help_text) in SERVICES.items()]
+        print("\n".join(lines))
         sys.exit(0 if argv else 2)
     command, rest = argv[0], argv[1:]
     if command == "run":
@@ -84,7 +90,12 @@ def main(argv: list[str] | None = None) -> None:
     if command in SERVICES:
         import importlib
 
-        importlib.import_module(SERVICES[command]).main(rest)
+        try:
+            module = importlib.import_module(SERVICES[command][0])
+        except ModuleNotFoundError as exc:
+            print(f"error: coaegis {command} is not available in this version ({exc.name})", file=sys.stderr)
+            sys.exit(2)
+        module.main(rest)
         return
     print(f"error: unknown command {command!r} (choose from {', '.join(commands)})", file=sys.stderr)
     sys.exit(2)

@@ -27,6 +27,8 @@ def service_arguments(description: str) -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (peer mode; repeatable)")
     p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config to start from (TLS, credentials); endpoints and mode are set on top")
     p.add_argument("--config", metavar="FILE", help="run configuration (TOML), e.g. a run directory's config.toml")
     p.add_argument("--case", default="smd", help="case preset when no --config is given")
     p.add_argument("--log-level", default="INFO")
@@ -38,6 +40,11 @@ def load_config(args: argparse.Namespace) -> RunConfig:
         return build_config(args.case, file=args.config)
     except ConfigError as exc:
         sys.exit(f"error: {exc}")
+
+
+def open_bus(args: argparse.Namespace) -> Bus:
+    """The service's session, from the common options."""
+    return Bus(args.run, args.connect, args.listen, args.zenoh_mode, config_file=args.zenoh_config)
 
 
 def setup_logging(name: str, level: str) -> None:

@@ -14,7 +14,6 @@ import logging
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from common import messages
@@ -23,7 +22,9 @@ from common.cases import get_case
 from common.config import RunConfig
 from services.bus import Bus, Event
 from services.design_optimiser.core import OptimiserCore
-from services.runtime import ServiceError, StopFlag, load_config, pump_until, service_arguments, setup_logging
+from services.runtime import (
+    ServiceError, StopFlag, load_config, open_bus, pump_until, service_arguments, setup_logging,
+)
 
 log = logging.getLogger("coaegis.optimiser")
 
@@ -118,7 +119,7 @@ class OptimiserService:
             else:
                 core.step, core.version = req["step"], req["version"]
             allocation = core.new_allocation(req["version"])
-            self.bus.put(self.bus.keys.allocation, "allocation", allocation)
+            self.bus.put(self.bus.keys.allocation, "allocation", allocation, droppable=True)
             self.publish_state()
             self.checkpoint()
         return core.allocation
@@ -154,7 +155,7 @@ class OptimiserService:
     def publish_state(self) -> None:
         state = self.core.distribution_state()
         self.last_state = messages.encode("distribution", state)
-        self.bus.put_bytes(self.bus.keys.distribution, self.last_state)
+        self.bus.put_bytes(self.bus.keys.distribution, self.last_state, droppable=True)
         self.jsonl.write(json.dumps(state) + "\n")
         self.jsonl.flush()
 
@@ -187,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("optimiser", args.log_level)
     config = load_config(args)
     torch.set_num_threads(1)
-    bus = Bus(args.run, args.connect, args.listen, args.zenoh_mode)
+    bus = open_bus(args)
     service = OptimiserService(config, bus, Path(args.run_dir))
     try:
         code = service.run()

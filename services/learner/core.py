@@ -83,8 +83,8 @@ class LearnerCore:
             raise FragmentRejected("wrong_slots", f"worker {frag['worker']} sent slots {frag['slots'].tolist()}")
         if frag["worker"] in self.fragments:
             raise FragmentRejected("duplicate", f"second fragment from {frag['worker']} for version {frag['version']}")
-        if frag["obs"].shape[0] != plan["n_steps"] or frag["obs"].shape[2] != self.case.obs_dim \
-                or frag["actions"].shape[2] != self.case.act_dim or frag["designs"].shape[1] != self.case.design_space.dim:
+        shapes = (frag["obs"].shape[0], frag["obs"].shape[2], frag["actions"].shape[2], frag["designs"].shape[1])
+        if shapes != (plan["n_steps"], self.case.obs_dim, self.case.act_dim, self.case.design_space.dim):
             raise FragmentRejected("bad_shape", f"fragment shapes do not match the round ({plan['n_steps']} steps)")
         self.fragments[frag["worker"]] = frag
 

@@ -25,7 +25,9 @@ from common.config import RunConfig
 from services.bus import Bus, Event
 from services.learner.core import FragmentRejected, LearnerCore
 from services.learner.records import RunRecorder
-from services.runtime import ServiceError, StopFlag, load_config, pump_until, service_arguments, setup_logging
+from services.runtime import (
+    ServiceError, StopFlag, load_config, open_bus, pump_until, service_arguments, setup_logging,
+)
 
 log = logging.getLogger("coaegis.learner")
 
@@ -101,7 +103,8 @@ class LearnerService:
                 stats["workers"] = float(len(self.workers))
                 recorder.record(self.core.step, stats)
                 self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
-                                                       "values": {k: float(v) for k, v in stats.items()}})
+                                                       "values": {k: float(v) for k, v in stats.items()}},
+                             droppable=True)
                 if self.core.version % cfg.checkpoint_every == 0:
                     self.core.checkpoint(self.run_dir / "checkpoints" / "learner.pt")
             self.bus.put_bytes(keys.weights, messages.encode("weights", self.core.weights_message()))
@@ -120,6 +123,7 @@ class LearnerService:
             }
             atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
             self.bus.put(keys.control, "control", {"command": "stop", "reason": "run finished"})
+            time.sleep(0.5)  # let the stop reach everyone before our liveliness token goes
             return summary
         finally:
             recorder.close()
@@ -151,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("learner", args.log_level)
     config = load_config(args)
     torch.set_num_threads(1)
-    bus = Bus(args.run, args.connect, args.listen, args.zenoh_mode)
+    bus = open_bus(args)
     try:
         LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout).run()
     except ServiceError as exc:

@@ -37,7 +37,8 @@ class WorkerCore:
         self.slots = np.array(sorted(int(s) for s in slots), np.int32)
         self.generation = version
         seed = self.config.seed
-        self.sim = self.case.make_batch(len(self.slots), [slot_seed(seed, int(s), ENV_STREAM, version) for s in self.slots])
+        env_seeds = [slot_seed(seed, int(s), ENV_STREAM, version) for s in self.slots]
+        self.sim = self.case.make_batch(len(self.slots), env_seeds)
         self.noise_rngs = [np.random.default_rng(slot_seed(seed, int(s), NOISE_STREAM, version)) for s in self.slots]
         n = len(self.slots)
         self.slot_epoch = np.full(n, -1)

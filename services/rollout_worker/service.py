@@ -13,19 +13,22 @@ import logging
 import os
 import socket
 import sys
+import time
 
 import numpy as np
 import torch
 
-from common import messages
 from common.cases import get_case
 from common.config import RunConfig
 from services.bus import Bus, Event
 from services.keys import check_chunk
 from services.rollout_worker.core import WorkerCore
-from services.runtime import StopFlag, load_config, service_arguments, setup_logging
+from services.runtime import (
+    StopFlag, load_config, open_bus, service_arguments, setup_logging,
+)
 
 log = logging.getLogger("coaegis.worker")
+LEARNER_GRACE_S = 3.0
 
 
 class WorkerService:
@@ -35,6 +38,7 @@ class WorkerService:
         self.pending_round: dict | None = None
         self.pending_eval: dict | None = None
         self.learner_seen = False
+        self.learner_lost_at: float | None = None
         self.exit_code: int | None = None
         self.stop = StopFlag()
         keys = bus.keys
@@ -48,10 +52,10 @@ class WorkerService:
     def handle(self, event: Event) -> None:
         if event.type == "live":
             if event.alive:
-                self.learner_seen = True
+                self.learner_seen, self.learner_lost_at = True, None
             elif self.learner_seen:
-                log.error("the learner was lost; stopping")
-                self.exit_code = 1
+                # The learner's token can vanish just before its final stop message arrives.
+                self.learner_lost_at = time.monotonic()
             return
         msg = self.bus.decode(event)
         if msg is None:
@@ -96,6 +100,9 @@ class WorkerService:
         while self.exit_code is None:
             if self.stop.set:
                 return 0
+            if self.learner_lost_at is not None and time.monotonic() - self.learner_lost_at > LEARNER_GRACE_S:
+                log.error("the learner was lost; stopping")
+                return 1
             event = self.bus.next_event(timeout=0.5)
             if event is not None:
                 self.handle(event)
@@ -120,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"error: {exc}")
     torch.set_num_threads(1)
     np.seterr(all="ignore")  # unstable designs overflow before the divergence check ends them
-    bus = Bus(args.run, args.connect, args.listen, args.zenoh_mode)
+    bus = open_bus(args)
     try:
         code = WorkerService(config, bus, worker_id).run()
     finally:

@@ -1,0 +1,280 @@
+"""Structural model, parameters and state space of the pitch-plunge-flap typical section.
+
+Design D = [x_cg_w, k_alpha, k_beta]: main-wing centre of gravity (semi-chords from mid-chord,
+positive aft), pitch stiffness about the elastic axis (N m/rad) and flap-hinge stiffness
+(N m/rad). The fixed section (geometry, masses, plunge spring, air) is `PPFParams`; every
+value is justified in docs/cases.md. Sign conventions are Theodorsen's (see `aero`):
+h positive down, alpha nose-up, beta flap trailing edge down.
+
+Equations of motion (per section of `span` metres, forces in N, moments in N m):
+
+    (A + rho B) y'' + (C + rho U D) y' + (E + rho U^2 F) y + rho U^3 W w = [0, 0, T]
+    w' = W1 y + U W2 w,            T = T_max a (flap-hinge torque, held over dt)
+
+A, C, E are the structural mass, damping and stiffness matrices; B, D, F, W, W1, W2 the
+aerodynamic ones (`aero.aero_matrices`, times the span). State s = [y, y', w] (12).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from functools import lru_cache
+
+import numpy as np
+import scipy.linalg
+
+from common.cases.ppf.aero import WAGNER_JONES, AeroMatrices, aero_matrices, quasi_steady_stiffness
+from common.cases.smd import check_designs as _check_designs
+from common.design_space import DesignParameter, DesignSpace
+
+PPF_DESIGN_SPACE = DesignSpace(
+    [
+        DesignParameter("x_cg_w", -0.8, 0.4, "semi-chords"),
+        DesignParameter("k_alpha", 50.0, 260.0, "N m/rad"),
+        DesignParameter("k_beta", 1.0, 30.0, "N m/rad"),
+    ]
+)
+
+N_DOF = 3
+N_LAG = 6
+N_STATE = 2 * N_DOF + N_LAG  # [h, alpha, beta, h', alpha', beta', w1..w6]
+
+
+@dataclass(frozen=True)
+class PPFParams:
+    """Fixed (non-design) parameters of the pitch-plunge-flap case. SI units unless stated.
+
+    Section
+      semi_chord      b, m. Tuned: the root of U_R(b) = 78.9 m/s for the paper's optimum is
+                      b = 0.1249987 m; the rounded 0.125 m gives U_R = 78.899 m/s.
+      span            length of wing the section stands for, m (all masses, stiffnesses and
+                      forces are totals over this span)
+      elastic_axis    a, semi-chords from mid-chord (x_f = -0.2 in the paper)
+      hinge           c_h, flap hinge, semi-chords from mid-chord (0.5: hinge at 75 % chord)
+      mass_wing       m_w, main-wing mass, kg (at x_cg_w, the design variable)
+      mass_flap       m_f, flap mass, kg, at x_cg_flap semi-chords
+      gyration_wing   radius of gyration of the main wing about its own cg, semi-chords
+      gyration_flap   radius of gyration of the flap about its own cg, semi-chords
+      k_h             plunge stiffness, N/m
+      c_h, c_alpha, c_beta   structural viscous damping, N s/m and N m s/rad
+      rho             air density, kg/m^3
+      wagner          (psi1, psi2, eps1, eps2) of the two-term Wagner approximation
+    Control and episodes
+      t_max           hinge torque limit T_max, N m (torque = t_max * a, a in [-1, 1])
+      dt              control period / zero-order-hold interval, s
+      episode_steps   time limit (truncation), steps
+      h_ref_max       reference levels drawn from U(-h_ref_max, h_ref_max), m
+      tau_min/max     hold time of each reference level, drawn from U(tau_min, tau_max), s
+      u_min/max       airspeed of an episode drawn from U(u_min, u_max), m/s
+      beta_dot_weight lambda of the flap-rate penalty, s^2/rad^2 (per step)
+      reward_offset   constant added to every step's reward
+      angle_limit     |alpha| or |beta| above this terminates, rad; |h| > 2 h_ref_max terminates too
+      init_noise      initial y and y' drawn from U(-init_noise, init_noise) (m, rad, m/s, rad/s)
+      obs_rate_bounds observation bounds (and clip) of [h', alpha', beta'], m/s and rad/s
+    """
+
+    semi_chord: float = 0.125
+    span: float = 1.0
+    elastic_axis: float = -0.2
+    hinge: float = 0.5
+    mass_wing: float = 2.0
+    mass_flap: float = 0.1
+    x_cg_flap: float = 0.75
+    gyration_wing: float = 1.5 / math.sqrt(12.0)
+    gyration_flap: float = 0.5 / math.sqrt(12.0)
+    k_h: float = 20.0
+    c_h: float = 0.0
+    c_alpha: float = 0.0
+    c_beta: float = 0.0
+    rho: float = 1.225
+    wagner: tuple[float, float, float, float] = WAGNER_JONES
+
+    t_max: float = 5.0
+    dt: float = 0.02
+    episode_steps: int = 512
+    h_ref_max: float = 1.0
+    tau_min: float = 2.0
+    tau_max: float = 4.0
+    u_min: float = 10.0
+    u_max: float = 80.0
+    beta_dot_weight: float = 0.01
+    reward_offset: float = 0.5
+    angle_limit: float = math.pi / 4
+    init_noise: float = 0.01
+    obs_rate_bounds: tuple[float, float, float] = (50.0, 500.0, 500.0)
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+                raise ValueError(f"PPFParams.{f.name} must be finite number(s), got {value!r}")
+        positive = ("semi_chord", "span", "mass_wing", "mass_flap", "k_h", "rho", "t_max", "dt",
+                    "h_ref_max", "tau_min", "u_min", "angle_limit")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPFParams.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("gyration_wing", "gyration_flap", "c_h", "c_alpha", "c_beta", "beta_dot_weight", "init_noise"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PPFParams.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not -1.0 < self.hinge < 1.0:
+            raise ValueError(f"PPFParams.hinge must lie strictly inside the chord (-1, 1), got {self.hinge!r}")
+        if not -1.0 <= self.elastic_axis <= self.hinge:
+            raise ValueError(f"PPFParams.elastic_axis must lie on the main wing [-1, hinge], got {self.elastic_axis!r}")
+        if not self.hinge <= self.x_cg_flap <= 1.0:
+            raise ValueError(f"PPFParams.x_cg_flap must lie on the flap [hinge, 1], got {self.x_cg_flap!r}")
+        psi1, psi2, eps1, eps2 = self.wagner
+        if not (psi1 >= 0 and psi2 >= 0 and psi1 + psi2 < 1 and eps1 > 0 and eps2 > 0):
+            raise ValueError(f"PPFParams.wagner must have psi_i >= 0, psi1 + psi2 < 1, eps_i > 0, got {self.wagner!r}")
+        if not self.tau_max >= self.tau_min:
+            raise ValueError(f"PPFParams.tau_max ({self.tau_max}) must be >= tau_min ({self.tau_min})")
+        if not self.u_max >= self.u_min:
+            raise ValueError(f"PPFParams.u_max ({self.u_max}) must be >= u_min ({self.u_min})")
+        if int(self.episode_steps) != self.episode_steps or self.episode_steps < 1:
+            raise ValueError(f"PPFParams.episode_steps must be a positive int, got {self.episode_steps!r}")
+        if not self.init_noise < min(self.h_ref_max, self.angle_limit):
+            raise ValueError("PPFParams.init_noise must be below h_ref_max and angle_limit")
+        if len(self.obs_rate_bounds) != 3 or not all(v > 0 for v in self.obs_rate_bounds):
+            raise ValueError(f"PPFParams.obs_rate_bounds must be 3 positive numbers, got {self.obs_rate_bounds!r}")
+
+    @property
+    def h_limit(self) -> float:
+        """|h| above this terminates the episode: twice the largest reference, m."""
+        return 2.0 * self.h_ref_max
+
+
+# ---------------------------------------------------------------------------
+# Matrices
+# ---------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=16)
+def section_aero(params: PPFParams) -> AeroMatrices:
+    """Aerodynamic matrices of the section (per unit span, times params.span), read-only."""
+    unit = aero_matrices(params.semi_chord, params.elastic_axis, params.hinge, params.wagner)
+    scaled = AeroMatrices(
+        B=unit.B * params.span, D=unit.D * params.span, F=unit.F * params.span,
+        W=unit.W * params.span, W1=unit.W1.copy(), W2=unit.W2.copy(),
+    )
+    for m in (scaled.B, scaled.D, scaled.F, scaled.W, scaled.W1, scaled.W2):
+        m.setflags(write=False)
+    return scaled
+
+
+@lru_cache(maxsize=16)
+def steady_aero_stiffness(params: PPFParams) -> np.ndarray:
+    """Steady aerodynamic stiffness per rho U^2 (3, 3): force on the left-hand side is rho U^2 K y.
+
+    Row 0 is the lift (positive up) per rho U^2, since the plunge force is -L and h points down.
+    """
+    K = quasi_steady_stiffness(section_aero(params))
+    K.setflags(write=False)
+    return K
+
+
+def mass_matrix(x_cg_w, params: PPFParams) -> np.ndarray:
+    """Structural mass matrix A (..., 3, 3) for main-wing cg positions x_cg_w (semi-chords).
+
+    Lumped masses: m_w at x_cg_w moves with h and alpha; m_f at x_cg_flap also with beta about
+    the hinge. A point at x_bar on the wing moves down by h + b (x_bar - a) alpha, on the flap
+    additionally by b (x_bar - c_h) beta. Each mass also has a moment of inertia about its own cg
+    (m r^2 b^2), rotating with alpha (wing) or alpha + beta (flap), so A is positive definite.
+    Units: kg (h-h), kg m (h-angle), kg m^2 (angle-angle).
+    """
+    p = params
+    b, a, c = p.semi_chord, p.elastic_axis, p.hinge
+    x = np.asarray(x_cg_w, dtype=np.float64)
+    A = np.zeros(x.shape + (3, 3))
+    arm_w = b * (x - a)  # wing cg behind the elastic axis, m
+    arm_fa = b * (p.x_cg_flap - a)  # flap cg behind the elastic axis, m
+    arm_fb = b * (p.x_cg_flap - c)  # flap cg behind the hinge, m
+    I_w = p.mass_wing * (p.gyration_wing * b) ** 2
+    I_f = p.mass_flap * (p.gyration_flap * b) ** 2
+    mw, mf = p.mass_wing, p.mass_flap
+    A[..., 0, 0] = mw + mf
+    A[..., 0, 1] = A[..., 1, 0] = mw * arm_w + mf * arm_fa
+    A[..., 0, 2] = A[..., 2, 0] = mf * arm_fb
+    A[..., 1, 1] = mw * arm_w**2 + I_w + mf * arm_fa**2 + I_f
+    A[..., 1, 2] = A[..., 2, 1] = mf * arm_fa * arm_fb + I_f
+    A[..., 2, 2] = mf * arm_fb**2 + I_f
+    return A
+
+
+def stiffness_matrix(k_alpha, k_beta, params: PPFParams) -> np.ndarray:
+    """Structural stiffness E = diag(k_h, k_alpha, k_beta) (..., 3, 3): N/m, N m/rad, N m/rad."""
+    k_alpha, k_beta = np.broadcast_arrays(np.asarray(k_alpha, np.float64), np.asarray(k_beta, np.float64))
+    E = np.zeros(k_alpha.shape + (3, 3))
+    E[..., 0, 0] = params.k_h
+    E[..., 1, 1] = k_alpha
+    E[..., 2, 2] = k_beta
+    return E
+
+
+def damping_matrix(params: PPFParams) -> np.ndarray:
+    """Structural damping C = diag(c_h, c_alpha, c_beta) (3, 3)."""
+    return np.diag([params.c_h, params.c_alpha, params.c_beta])
+
+
+def _as_designs(designs) -> np.ndarray:
+    designs = np.asarray(designs, dtype=np.float64)
+    if designs.ndim == 1:
+        designs = designs[None, :]
+    if designs.ndim != 2 or designs.shape[1] != 3:
+        raise ValueError(f"designs must have shape (n, 3) ordered [x_cg_w, k_alpha, k_beta], got {designs.shape}")
+    return designs
+
+
+def continuous_matrices(designs, airspeeds, params: PPFParams) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous state space s' = A s + B a for n (design, airspeed) pairs.
+
+    designs (n, 3) or (3,); airspeeds (n,) or scalar, m/s. s = [y, y', w] (12), a the
+    normalised action (torque T_max a). Returns A (n, 12, 12), B (n, 12) (B per unit action).
+    """
+    designs = _as_designs(designs)
+    n = len(designs)
+    U = np.broadcast_to(np.asarray(airspeeds, dtype=np.float64), (n,))
+    p, ae = params, section_aero(params)
+    rho = p.rho
+    M = mass_matrix(designs[:, 0], p) + rho * ae.B
+    K = stiffness_matrix(designs[:, 1], designs[:, 2], p) + rho * U[:, None, None] ** 2 * ae.F
+    Cd = damping_matrix(p) + rho * U[:, None, None] * ae.D
+    Wu = rho * U[:, None, None] ** 3 * ae.W
+    Minv = np.linalg.inv(M)
+    A = np.zeros((n, N_STATE, N_STATE))
+    A[:, 0:3, 3:6] = np.eye(3)
+    A[:, 3:6, 0:3] = -(Minv @ K)
+    A[:, 3:6, 3:6] = -(Minv @ Cd)
+    A[:, 3:6, 6:] = -(Minv @ Wu)
+    A[:, 6:, 0:3] = ae.W1
+    A[:, 6:, 6:] = U[:, None, None] * ae.W2
+    B = np.zeros((n, N_STATE))
+    B[:, 3:6] = Minv[:, :, 2] * p.t_max  # the torque acts on the beta equation only
+    return A, B
+
+
+def zoh_matrices(designs, airspeeds, params: PPFParams) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation over params.dt: s_{n+1} = Ad s_n + Bd a_n.
+
+    expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, 1]] (augmented-matrix method, no inverse of A,
+    which is singular at divergence). Returns Ad (n, 12, 12), Bd (n, 12).
+    """
+    A, B = continuous_matrices(designs, airspeeds, params)
+    n = len(A)
+    aug = np.zeros((n, N_STATE + 1, N_STATE + 1))
+    aug[:, :N_STATE, :N_STATE] = A
+    aug[:, :N_STATE, N_STATE] = B
+    E = scipy.linalg.expm(aug * params.dt)
+    return E[:, :N_STATE, :N_STATE], E[:, :N_STATE, N_STATE]
+
+
+def static_stiffness(design, airspeed: float, params: PPFParams) -> np.ndarray:
+    """Total static stiffness E + rho U^2 K_steady (3, 3) at one design and airspeed."""
+    design = _as_designs(design)[0]
+    E = stiffness_matrix(design[1], design[2], params)
+    return E + params.rho * float(airspeed) ** 2 * steady_aero_stiffness(params)
+
+
+def check_designs(designs, design_space: DesignSpace = PPF_DESIGN_SPACE) -> np.ndarray:
+    """Validate physical designs of shape (n, 3); raise ValueError naming the offending parameter."""
+    return _check_designs(designs, design_space)
