@@ -62,7 +62,9 @@ class RunConfig:
     checkpoint_every: int = 10
     """Learner and optimiser checkpoint interval, in PPO updates (and always at the end)."""
     round_timeout_s: float = 120.0
-    """How long the learner waits for one round's fragments before failing the run."""
+    """How long a service waits on a live peer that makes no progress (a round, a query) before failing."""
+    peer_wait_s: float = 600.0
+    """How long the learner waits for a lost optimiser, or for any worker, to come (back) before failing."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
@@ -85,6 +87,7 @@ class RunConfig:
         need(self.design_lr > 0 and math.isfinite(self.design_lr), "design_lr", "must be a positive number")
         need(0 < self.init_std_fraction <= 1, "init_std_fraction", "must be in (0, 1]")
         need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
+        need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
 
     # --- derived schedule quantities ----------------------------------------------------
     @property

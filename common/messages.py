@@ -139,7 +139,8 @@ def _decode_weights(m: dict) -> dict:
     obs_var = unpack_array(m.get("obs_var"), "obs_var", "float64", obs_mean.shape)
     if (obs_var < 0).any():
         raise MessageError("out_of_range", "obs_var: negative variance")
-    return {"version": _int(m, "version"), "tensors": tensors, "obs_mean": obs_mean, "obs_var": obs_var}
+    return {"version": _int(m, "version"), "incarnation": _str(m, "incarnation", max_len=64), "tensors": tensors,
+            "obs_mean": obs_mean, "obs_var": obs_var}
 
 
 def _decode_round(m: dict) -> dict:
@@ -157,6 +158,8 @@ def _decode_round(m: dict) -> dict:
         raise MessageError("out_of_range", "assignment: a slot is assigned to more than one worker")
     return {
         "version": _int(m, "version"),
+        "incarnation": _str(m, "incarnation", max_len=64),
+        "revision": _int(m, "revision"),
         "n_steps": _int(m, "n_steps", 1, 1_000_000),
         "assignment": assignment,
         "allocation": allocation,
@@ -183,6 +186,7 @@ def _decode_fragment(m: dict) -> dict:
     design_dim = _int(m, "design_dim", 1, 10_000)
     out = {
         "worker": _str(m, "worker"),
+        "incarnation": _str(m, "incarnation", max_len=64),
         "version": _int(m, "version"),
         "epoch": _int(m, "epoch"),
         "slots": _slot_ids(m, "slots", n),
@@ -196,16 +200,33 @@ def _decode_fragment(m: dict) -> dict:
         "values": unpack_array(m.get("values"), "values", "float32", (T, n)),
         "bootstrap_values": unpack_array(m.get("bootstrap_values"), "bootstrap_values", "float32", (T, n)),
         "last_values": unpack_array(m.get("last_values"), "last_values", "float32", (n,)),
-        "episode_returns": unpack_array(m.get("episode_returns"), "episode_returns", "float64", (None,)),
+        **_episode_arrays(m),
         "sim_s": _float(m, "sim_s"),  # the worker's time in the simulator and in the policy this round
         "policy_s": _float(m, "policy_s"),
     }
     if (np.abs(out["designs"]) > 1.0 + 1e-6).any():
         raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
     n_done = int((out["terminations"] | out["truncations"]).sum())
+    if not np.isin(out["episode_slots"], out["slots"]).all():
+        raise MessageError("out_of_range", "episode_slots: an episode of a slot not in this fragment")
     if out["episode_returns"].size != n_done:
         raise MessageError("bad_shape",
                            f"episode_returns: {out['episode_returns'].size} entries for {n_done} episode ends")
+    return out
+
+
+def _episode_arrays(m: dict) -> dict:
+    """Complete episodes as parallel arrays: slot, per-slot index, return, length."""
+    returns = unpack_array(m.get("episode_returns"), "episode_returns", "float64", (None,))
+    k = returns.shape[0]
+    out = {
+        "episode_slots": unpack_array(m.get("episode_slots"), "episode_slots", "int32", (k,)),
+        "episode_indices": unpack_array(m.get("episode_indices"), "episode_indices", "int64", (k,)),
+        "episode_returns": returns,
+        "episode_lengths": unpack_array(m.get("episode_lengths"), "episode_lengths", "int32", (k,)),
+    }
+    if k and (out["episode_slots"].min() < 0 or out["episode_indices"].min() < 0 or out["episode_lengths"].min() < 1):
+        raise MessageError("out_of_range", "episodes: negative slot or index, or a length below 1")
     return out
 
 
@@ -237,6 +258,7 @@ def _decode_eval_request(m: dict) -> dict:
     return {
         "request": _int(m, "request"),
         "version": _int(m, "version"),
+        "incarnation": _str(m, "incarnation", max_len=64),
         "designs": designs,
         "seeds": unpack_array(m.get("seeds"), "seeds", "uint64", (k,)),
         "assignment": assignment,
@@ -255,11 +277,12 @@ def _decode_eval_result(m: dict) -> dict:
 
 
 def _decode_allocation_request(m: dict) -> dict:
-    return {"version": _int(m, "version"), "step": _int(m, "step"), "episodes": _int(m, "episodes")}
+    """The learner's question; it carries the complete episodes of the current epoch so far."""
+    return {"version": _int(m, "version"), "step": _int(m, "step"), "incarnation": _str(m, "incarnation", max_len=64),
+            "epoch": _int(m, "epoch"), **_episode_arrays(m)}
 
 
-def _decode_finish_request(m: dict) -> dict:
-    return {"version": _int(m, "version"), "step": _int(m, "step"), "episodes": _int(m, "episodes")}
+_decode_finish_request = _decode_allocation_request
 
 
 def _decode_final_report(m: dict) -> dict:

@@ -39,7 +39,8 @@ def parse_set(items: list[str]) -> dict:
 
 def cmd_run(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="coaegis run", description="run a co-design study on this machine")
-    p.add_argument("case", help="case study: smd, ppf or glider")
+    p.add_argument("case", nargs="?", help="case study: smd, ppf or glider")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its checkpoints (same config, same run id)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="rollout worker processes (default: one per core)")
     p.add_argument("--seed", type=int)
@@ -52,6 +53,10 @@ def cmd_run(argv: list[str]) -> int:
                    help="override one config field, e.g. --set n_eval=16 --set ppo.learning_rate=1e-3")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.resume:
+        return resume_run(args)
+    if args.case is None:
+        p.error("the case is required (or --resume RUN_DIR)")
     try:
         overrides = parse_set(args.set)
         for name in ("seed", "mode", "design", "total_steps"):
@@ -73,6 +78,28 @@ def cmd_run(argv: list[str]) -> int:
     from services.launcher.local import run_local
 
     return run_local(config, args.workers, args.run_dir, progress=not args.no_progress)
+
+
+def resume_run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    run_dir = Path(args.resume)
+    try:
+        config = build_config(file=run_dir / "config.toml")
+        run_id = json.loads((run_dir / "run.json").read_text())["run"]
+    except (ConfigError, OSError, ValueError, KeyError) as exc:
+        print(f"error: --resume {run_dir}: not a run directory ({exc})", file=sys.stderr)
+        return 2
+    if (run_dir / "summary.json").exists():
+        print(f"error: --resume {run_dir}: the run has already finished (summary.json exists)", file=sys.stderr)
+        return 2
+    if not (run_dir / "checkpoints" / "learner.pt").exists():
+        print(f"error: --resume {run_dir}: no learner checkpoint yet; start the run again instead", file=sys.stderr)
+        return 2
+    from services.launcher.local import run_local
+
+    return run_local(config, args.workers, run_dir, run_id=run_id, progress=not args.no_progress, resume=True)
 
 
 def main(argv: list[str] | None = None) -> None:

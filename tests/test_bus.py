@@ -25,12 +25,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def make_request(version: int = 2, step: int = 64) -> dict:
+    return {"version": version, "step": step, "incarnation": "abcd", "epoch": 0,
+            "episode_slots": np.array([0, 1], np.int32), "episode_indices": np.array([0, 0], np.int64),
+            "episode_returns": np.array([-3.0, -4.5]), "episode_lengths": np.array([256, 256], np.int32)}
+
+
 def make_fragment(worker: str = "w1", version: int = 3, T: int = 4, n: int = 2) -> dict:
     rng = np.random.default_rng(version)
     terminations = np.zeros((T, n), bool)
     terminations[2, 1] = True
     return {
-        "worker": worker, "version": version, "epoch": 1,
+        "worker": worker, "incarnation": "abcd", "version": version, "epoch": 1,
         "n_steps": T, "n_slots": n, "obs_dim": 3, "act_dim": 1, "design_dim": 2,
         "slots": np.arange(n, dtype=np.int32), "designs": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
         "obs": rng.standard_normal((T, n, 3)).astype(np.float32),
@@ -41,7 +47,9 @@ def make_fragment(worker: str = "w1", version: int = 3, T: int = 4, n: int = 2) 
         "values": rng.standard_normal((T, n)).astype(np.float32),
         "bootstrap_values": np.zeros((T, n), np.float32),
         "last_values": rng.standard_normal(n).astype(np.float32),
-        "episode_returns": np.array([-12.5]), "sim_s": 0.004, "policy_s": 0.002,
+        "episode_slots": np.array([1], np.int32), "episode_indices": np.array([0], np.int64),
+        "episode_returns": np.array([-12.5]), "episode_lengths": np.array([3], np.int32),
+        "sim_s": 0.004, "policy_s": 0.002,
     }
 
 
@@ -186,7 +194,7 @@ class Requester(threading.Thread):
     def run(self) -> None:
         bus, key, reply_kind, timeout = self.args
         try:
-            self.result = bus.request(key, "allocation_request", {"version": 2, "step": 64, "episodes": 5},
+            self.result = bus.request(key, "allocation_request", make_request(),
                                       reply_kind, timeout=timeout)
         except BaseException as exc:  # reported by the test thread
             self.error = exc
@@ -251,7 +259,8 @@ def test_request_reply_round_trip(pair):
 
     def respond(bus, ev):
         req = bus.decode(ev)
-        assert req == {"version": 2, "step": 64, "episodes": 5}
+        assert req["version"] == 2 and req["step"] == 64 and req["incarnation"] == "abcd"
+        np.testing.assert_array_equal(req["episode_returns"], [-3.0, -4.5])
         bus.reply(ev.query, "allocation", dict(allocation(), valid_from_version=req["version"]))
 
     ev, result = ask(server, client, respond)
@@ -316,7 +325,7 @@ def test_malformed_query_is_counted_by_the_server(pair):
 def test_request_without_a_queryable_returns_none(pair):
     _, client = pair
     t0 = time.monotonic()
-    assert client.request(client.keys.rpc_finish, "finish_request", {"version": 0, "step": 0, "episodes": 0},
+    assert client.request(client.keys.rpc_finish, "finish_request", make_request(0, 0),
                           "final_report", timeout=1.0) is None
     assert time.monotonic() - t0 < 3.0
 

@@ -25,11 +25,13 @@ def drive_schedule(config):
         step = version * config.steps_per_round
         if core.needs_new_epoch(version):
             if core.allocation is not None:
-                for slot, design in enumerate(core.allocation["designs"]):
-                    core.add_episode({"worker": "w", "slot": slot, "index": version, "epoch": core.epoch,
-                                      "version": version, "component": int(core.allocation["components"][slot]),
-                                      "design": design, "return": synthetic_return(design), "length": 256})
-                if core.end_outer_iteration(step, version).get("stepped"):
+                designs = core.allocation["designs"]
+                n = len(designs)
+                request = {"epoch": core.epoch, "episode_slots": np.arange(n, dtype=np.int32),
+                           "episode_indices": np.full(n, version, np.int64),
+                           "episode_returns": np.array([synthetic_return(d) for d in designs]),
+                           "episode_lengths": np.full(n, 256, np.int32)}
+                if core.end_outer_iteration(step, version, core.episodes_of(request)).get("stepped"):
                     updates.append(step)
                 if core.prune_due():
                     request = core.start_evaluation(["w"])
@@ -96,7 +98,7 @@ def one_round(workers):
     for w in workers:
         core = WorkerCore(w, config, case)
         core.handle_weights(weights)
-        outputs[w] = core.handle_round(plan)
+        [outputs[w]] = core.handle_round(plan)
     return learner, outputs
 
 
@@ -123,6 +125,10 @@ def test_learner_rejects_fragments_that_do_not_belong_to_the_round():
         learner.add_fragment({**fragment, "slots": outs["w2"][0]["slots"]})
     with pytest.raises(FragmentRejected, match="wrong_slots"):
         learner.add_fragment({**fragment, "worker": "intruder"})
+    with pytest.raises(FragmentRejected, match="wrong_incarnation"):
+        learner.add_fragment({**fragment, "incarnation": "other"})
+    with pytest.raises(FragmentRejected, match="wrong_design"):
+        learner.add_fragment({**fragment, "designs": fragment["designs"] * 0.5})
     with pytest.raises(FragmentRejected, match="wrong_epoch"):
         learner.add_fragment({**fragment, "epoch": 3})
     learner.add_fragment(fragment)
@@ -133,19 +139,50 @@ def test_learner_rejects_fragments_that_do_not_belong_to_the_round():
     assert learner.round_complete
 
 
-def test_worker_resets_slots_at_a_design_change_and_drops_the_cut_episode():
+def test_worker_restarts_every_slot_at_an_epoch_start_and_keeps_them_within_one():
     config, case = small_config(), get_case("smd")
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
     worker = WorkerCore("w", config, case)
     worker.handle_weights(learner.weights_message())
     first = optimiser.new_allocation(0)
-    _, episodes = worker.handle_round(learner.plan_round(["w"], first))
+    [(_, episodes)] = worker.handle_round(learner.plan_round(["w"], first))
     assert episodes == []  # 16 steps of a 256-step episode: nothing completed yet
-    assert np.all(worker.episode_length == 16)
-    second = optimiser.new_allocation(1)
-    plan = learner.plan_round(["w"], second)
-    plan["version"] = 1
+    [group] = worker.groups
+    assert np.all(group.episode_length == 16)
+    # Same epoch, next version: the slots go on.
+    plan = dict(learner.plan_round(["w"], first), version=1)
     worker.policy_version = 1
     worker.handle_round(plan)
-    assert np.all(worker.episode_length == 16)  # every slot restarted with its new design
-    np.testing.assert_array_equal(worker.designs, second["designs"])
+    assert worker.groups == [group] and np.all(group.episode_length == 32)
+    # New epoch: every slot restarts with its new design.
+    second = optimiser.new_allocation(2)
+    plan = dict(learner.plan_round(["w"], second), version=2)
+    worker.policy_version = 2
+    worker.handle_round(plan)
+    [fresh] = worker.groups
+    assert fresh is not group and np.all(fresh.episode_length == 16)
+    np.testing.assert_array_equal(fresh.designs, second["designs"])
+
+
+def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
+    config, case = small_config(), get_case("smd")
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    workers = {w: WorkerCore(w, config, case) for w in ("a", "b")}
+    weights = learner.weights_message()
+    for core in workers.values():
+        core.handle_weights(weights)
+    plan = learner.plan_round(["a", "b"], optimiser.new_allocation(0))
+    [(piece, _)] = workers["a"].handle_round(plan)
+    learner.add_fragment(piece)
+    assert learner.missing_workers() == ["b"]
+    revised = learner.reassign(["a"])  # b is gone before sending anything
+    assert revised["revision"] == 1 and revised["assignment"]["a"].tolist() == [0, 1, 2, 3]
+    pieces = workers["a"].handle_round(revised)
+    assert [p[0]["slots"].tolist() for p in pieces] == [[0, 1], [2, 3]]  # the old piece again, and the new one
+    learner.add_fragment(pieces[1][0])
+    assert learner.round_complete
+    with pytest.raises(FragmentRejected, match="duplicate"):
+        learner.add_fragment(pieces[1][0])
+    before = learner.step
+    learner.update()
+    assert learner.step - before == config.n_env * plan["n_steps"]

@@ -128,15 +128,20 @@ def alive(pid: int) -> bool:
     return "State:\tZ" not in status
 
 
-def start_long_run(run_dir: Path):
+def metric_rows(run_dir: Path) -> int:
+    path = run_dir / "metrics.csv"
+    return max(len(path.read_text().splitlines()) - 1, 0) if path.exists() else 0
+
+
+def start_long_run(run_dir: Path, *extra, rows: int = 1):
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--workers", "2", "--run-dir",
-                             str(run_dir), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             str(run_dir), "--no-progress", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    deadline = time.monotonic() + 60
-    while not (run_dir / "metrics.csv").exists() or (run_dir / "metrics.csv").stat().st_size == 0:
+    deadline = time.monotonic() + 90
+    while metric_rows(run_dir) < rows:
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert time.monotonic() < deadline, "the run never started"
-        time.sleep(0.2)
+        time.sleep(0.05)
     kids = children_of(proc.pid)
     assert len(kids) == 4  # optimiser, learner, two workers
     return proc, kids
@@ -153,11 +158,55 @@ def test_sigint_stops_every_child(tmp_path):
     assert not [k for k in kids if alive(k)]
 
 
-def test_a_dead_worker_fails_the_run_and_says_which(tmp_path):
-    proc, kids = start_long_run(tmp_path / "killed")
+def test_a_killed_worker_costs_slots_not_the_run(tmp_path):
+    """SIGKILL a worker mid-run: the learner reassigns its slots (the batch completes), the
+    launcher starts a replacement, and the run ends on exactly the configured step count."""
+    run_dir = tmp_path / "killed"
+    proc, kids = start_long_run(run_dir, "--total-steps", "81920", rows=2)
     worker = next(k for k in kids if "worker-001" in Path(f"/proc/{k}/cmdline").read_text())
     os.kill(worker, signal.SIGKILL)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    assert "rollout-worker-1 exited with code -9" in err and "starting a replacement" in err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["total_steps"] == 81920
+    rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
+    steps = [int(r["step"]) for r in rows]
+    assert steps == list(range(4096, 81921, 4096))  # every batch complete, none counted twice
+    assert (run_dir / "logs" / "worker-001r1.log").exists()
+
+
+def test_learner_killed_and_resumed_gives_the_uninterrupted_result(short_run, tmp_path):
+    """SIGKILL the learner mid-run, then `coaegis run --resume`: the same summary numbers as the
+    uninterrupted run with the same seed (synchronous mode)."""
+    _, reference = short_run
+    run_dir = tmp_path / "resumed"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--workers", "2", "--seed", "0",
+                             "--run-dir", str(run_dir), "--no-progress", *SHORT],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90
+    while metric_rows(run_dir) < 5:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    learner = next(k for k in children_of(proc.pid) if "services.learner" in Path(f"/proc/{k}/cmdline").read_text())
+    os.kill(learner, signal.SIGKILL)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1
-    assert "rollout-worker-1 exited with code -9" in err
-    assert not [k for k in kids if alive(k)]
+    assert proc.returncode == 1 and "learner exited with code -9" in err and "--resume" in err
+    assert not (run_dir / "summary.json").exists()
+    result = coaegis("run", "--resume", str(run_dir), "--workers", "2", "--no-progress")
+    assert result.returncode == 0, result.stderr[-3000:]
+    resumed = json.loads((run_dir / "summary.json").read_text())
+    strip = lambda s: {k: v for k, v in s.items() if k not in VOLATILE | {"resumed"}}  # noqa: E731
+    assert resumed["resumed"] is True
+    assert strip(resumed) == strip(reference)
+    steps = [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
+    assert steps == list(range(2048, 16385, 2048))  # rows after the checkpoint were replaced, not repeated
+
+
+def test_resume_refuses_what_it_cannot_continue(short_run, tmp_path):
+    run_dir, _ = short_run
+    result = coaegis("run", "--resume", str(run_dir))
+    assert result.returncode == 2 and "already finished" in result.stderr
+    result = coaegis("run", "--resume", str(tmp_path / "nothing"))
+    assert result.returncode == 2 and "not a run directory" in result.stderr

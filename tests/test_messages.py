@@ -44,6 +44,7 @@ def _build_samples() -> dict[str, dict]:
     cfg = build_config("smd", overrides={"n_env": 4, "total_steps": 64, "n_step": 8, "n_design": 2, "n_eval": 2})
     case = get_case("smd")
     learner, optimiser = LearnerCore(cfg, case), OptimiserCore(cfg, case)
+    optimiser.incarnation = learner.incarnation
     worker = WorkerCore("w1", cfg, case)
 
     allocation = optimiser.new_allocation(0)
@@ -52,10 +53,8 @@ def _build_samples() -> dict[str, dict]:
     worker.handle_weights(messages.decode("weights", messages.encode("weights", weights)))
     # A round as long as an episode, so every slot ends at least one episode inside the fragment.
     long_round = messages.decode("round", messages.encode("round", dict(round_msg, n_steps=case.episode_steps)))
-    fragment, episodes = worker.handle_round(long_round)
+    [(fragment, episodes)] = worker.handle_round(long_round)
     assert len(episodes) >= 2 and len(fragment["episode_returns"]) == len(episodes)
-    for ep in episodes:
-        optimiser.add_episode(ep)
 
     eval_request = optimiser.start_evaluation(["w1", "w2"])
     eval_result = worker.handle_eval(messages.decode("eval_request", messages.encode("eval_request", eval_request)))
@@ -68,7 +67,9 @@ def _build_samples() -> dict[str, dict]:
                                "returns": -rng.random(final["n_items"]) * 100})
     final_report = optimiser.finish_final_evaluation()
 
-    rpc = {"version": learner.version, "step": learner.step, "episodes": learner.episodes}
+    rpc = {"version": learner.version, "step": learner.step, "incarnation": learner.incarnation,
+           "epoch": allocation["epoch"],
+           **{k: fragment[k] for k in ("episode_slots", "episode_indices", "episode_returns", "episode_lengths")}}
     return {
         "weights": weights,
         "round": round_msg,
@@ -78,7 +79,7 @@ def _build_samples() -> dict[str, dict]:
         "eval_request": eval_request,
         "eval_result": eval_result,
         "allocation_request": dict(rpc),
-        "finish_request": {"version": 3, "step": 96, "episodes": 7},
+        "finish_request": dict(rpc, version=3, step=96),
         "final_report": final_report,
         "distribution": optimiser.distribution_state(),
         "metrics": {"step": 32, "version": 1, "values": {"policy_loss": -0.012, "value_loss": 3.5,
@@ -388,11 +389,17 @@ MALFORMED = [
     # the two request messages
     C("allocation_request", put("version", -1), "out_of_range", id="allocation_request-negative-version"),
     C("allocation_request", put("step", True), "bad_type", id="allocation_request-step-bool"),
-    C("allocation_request", put("episodes", 1.5), "bad_type", id="allocation_request-episodes-float"),
-    C("allocation_request", put("episodes", 2**63), "out_of_range", id="allocation_request-episodes-huge"),
+    C("allocation_request", put("epoch", 1.5), "bad_type", id="allocation_request-epoch-float"),
+    C("allocation_request", put("incarnation", ""), "bad_type", id="allocation_request-empty-incarnation"),
+    C("allocation_request", arr("episode_returns", at(0, np.nan)), "non_finite", id="allocation_request-nan-return"),
+    C("allocation_request", arr("episode_slots", at(0, -1)), "out_of_range", id="allocation_request-negative-slot"),
+    C("allocation_request", arr("episode_lengths", lambda a: a[:-1]), "bad_shape",
+      id="allocation_request-lengths-short"),
+    C("allocation_request", arr("episode_indices", lambda a: a.astype(np.int32)), "bad_dtype",
+      id="allocation_request-indices-int32"),
     C("finish_request", put("step", -64), "out_of_range", id="finish_request-negative-step"),
     C("finish_request", put("version", False), "bad_type", id="finish_request-version-bool"),
-    C("finish_request", put("episodes", "7"), "bad_type", id="finish_request-episodes-str"),
+    C("finish_request", put("epoch", "7"), "bad_type", id="finish_request-epoch-str"),
     # final_report
     C("final_report", put("best_eval_return", NAN), "non_finite", id="final_report-best-return-nan"),
     C("final_report", put("best_eval_return", INF), "non_finite", id="final_report-best-return-inf"),

@@ -47,9 +47,8 @@ class OptimiserCore:
         self.version = 0
         self.outer_iterations = 0
         self.n_updates = 0
-        self.pending: list[dict] = []  # complete episodes since the last mixture update
-        self.seen: set[tuple[str, int, int]] = set()
-        self.episodes_total = 0
+        self.observed: list[dict] = []  # episodes of the current epoch already shown to monitors
+        self.incarnation = ""  # the learner we answer
         self.ranking: list[dict] = []
         self.prune_events: list[dict] = []
         self.recent = deque(maxlen=512)
@@ -60,21 +59,27 @@ class OptimiserCore:
         self.evaluating = False
         self.finished = False
 
-    # --- episodes --------------------------------------------------------------------------
-    def add_episode(self, ep: dict) -> bool:
-        """Record a complete episode; False for a duplicate or one that cannot be charged."""
-        key = (ep["worker"], ep["slot"], ep["index"])
-        if key in self.seen:
-            return False
-        if ep["slot"] >= self.config.n_env or ep["design"].shape != (self.space.dim,):
-            raise ValueError(f"episode slot {ep['slot']} / design shape {ep['design'].shape} do not fit the run")
-        self.seen.add(key)
-        self.episodes_total += 1
-        self.recent.append({"design": ep["design"].tolist(), "return": ep["return"], "component": ep["component"],
-                            "epoch": ep["epoch"]})
-        if self.allocation is not None and ep["epoch"] == self.epoch:
-            self.pending.append(ep)
-        return True
+    # --- episodes ------------------------------------------------------------------------
+    def episodes_of(self, req: dict) -> list[dict]:
+        """The complete episodes the learner reports for the current epoch, each charged to the
+        component (and the unclipped sample) that produced its slot's design."""
+        if self.allocation is None or req["epoch"] != self.epoch:
+            return []
+        out = []
+        for slot, index, ret, length in zip(req["episode_slots"].tolist(), req["episode_indices"].tolist(),
+                                            req["episode_returns"].tolist(), req["episode_lengths"].tolist()):
+            if slot >= self.config.n_env:
+                raise ValueError(f"episode of slot {slot} beyond n_env={self.config.n_env}")
+            out.append({"slot": slot, "index": index, "return": ret, "length": length,
+                        "component": int(self.allocation["components"][slot])})
+        return out
+
+    def observe(self, episodes: list[dict]) -> None:
+        """Keep the latest sampled designs and their returns for the distribution state."""
+        for ep in episodes[len(self.observed):]:  # within an epoch the learner's list only grows
+            self.recent.append({"design": self.allocation["designs"][ep["slot"]].tolist(), "return": ep["return"],
+                                "component": ep["component"], "epoch": self.epoch})
+        self.observed = episodes
 
     # --- the schedule ----------------------------------------------------------------------
     @property
@@ -97,13 +102,13 @@ class OptimiserCore:
             return False
         return version % self.config.n_inner == 0 and version > self.allocation["valid_from_version"]
 
-    def end_outer_iteration(self, step: int, version: int) -> dict:
+    def end_outer_iteration(self, step: int, version: int, episodes: list[dict]) -> dict:
         """Update the mixture on the episodes of the iteration that just ended (past the warm start)."""
         self.step, self.version = step, version
         self.outer_iterations += 1
         info = {"stepped": False, "reason": "warm start" if not self.past_freeze else None}
         if self.mode == "gmm" and self.past_freeze:
-            eps = sorted(self.pending, key=lambda e: (e["slot"], e["index"]))  # arrival order must not matter
+            eps = sorted(episodes, key=lambda e: (e["slot"], e["index"]))
             if eps:
                 slots = np.array([e["slot"] for e in eps])
                 comps = np.array([e["component"] for e in eps])
@@ -112,7 +117,6 @@ class OptimiserCore:
                 info = {"stepped": False, "reason": "no complete episodes"}
             if info.get("stepped"):
                 self.n_updates += 1
-        self.pending = []
         self.last_update = info
         return info
 
@@ -139,7 +143,7 @@ class OptimiserCore:
         self.version = version
         self.allocation = {"epoch": self.epoch, "valid_from_version": version, "n_env": n,
                            "designs": designs.astype(np.float64), "components": components}
-        self.pending = []
+        self.observed = []
         return self.allocation
 
     # --- evaluation ------------------------------------------------------------------------
@@ -167,7 +171,8 @@ class OptimiserCore:
         designs = np.concatenate([g[2] for g in groups])
         seeds = np.concatenate([self._eval_seeds(n_eval) for _ in groups])
         self.eval_count += 1
-        request = {"request": self.eval_count, "version": self.version, "n_items": len(designs),
+        request = {"request": self.eval_count, "version": self.version, "incarnation": self.incarnation,
+                   "n_items": len(designs),
                    "designs": designs, "seeds": seeds, "assignment": assign_slots(workers, len(designs))}
         self.evaluation = {"request": request, "groups": groups, "final": final,
                            "returns": np.full(len(designs), np.nan), "done": np.zeros(len(designs), bool)}
@@ -276,6 +281,17 @@ class OptimiserCore:
             "np_rng": self.np_rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
             "allocation": self.allocation, "unclipped": self.unclipped, "epoch": self.epoch, "step": self.step,
             "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
-            "pending": self.pending, "seen": sorted(self.seen), "episodes_total": self.episodes_total,
             "ranking": self.ranking, "prune_events": self.prune_events, "eval_count": self.eval_count,
+            "last_update": self.last_update,
         }
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.mixture is not None:
+            self.mixture.load_state_dict(state["mixture"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        self.torch_gen.set_state(state["torch_gen"])
+        for name in ("allocation", "unclipped", "epoch", "step", "version", "outer_iterations", "n_updates",
+                     "ranking", "prune_events", "eval_count", "last_update"):
+            setattr(self, name, state[name])
+        self.evaluation, self.evaluating, self.final_report, self.finished = None, False, None, False
+        self.observed = []

@@ -1,10 +1,11 @@
 """Design optimiser service: the Zenoh shell around `OptimiserCore`.
 
-It answers the learner's allocation queries (first finishing the outer iteration: waiting
-for every episode the learner has seen, updating the mixture, evaluating and pruning when
-due), publishes the allocation and the full distribution state after every change, answers
-queries for that state so a late subscriber needs no history, and appends every published
-state to distribution.jsonl.
+It answers the learner's allocation queries (first finishing the outer iteration: updating
+the mixture on the complete episodes the learner reports, evaluating and pruning when due),
+publishes the allocation and the full distribution state after every change, answers queries
+for that state so a late subscriber needs no history, and appends every published state to
+distribution.jsonl. It checkpoints at the start of every outer iteration and keeps the last
+few, so a learner resumed from an older checkpoint can be followed back exactly.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import torch
 
 from common import messages
-from common.atomic_io import atomic_torch_save
+from common.atomic_io import atomic_torch_save, atomic_write_text
 from common.cases import get_case
 from common.config import RunConfig
 from services.bus import Bus, Event
@@ -30,19 +31,27 @@ log = logging.getLogger("coaegis.optimiser")
 
 
 class OptimiserService:
-    def __init__(self, config: RunConfig, bus: Bus, run_dir: Path):
+    def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
-        self.core = OptimiserCore(config, get_case(config.case))
+        self.case = get_case(config.case)
+        self.core = OptimiserCore(config, self.case)
+        self.checkpoints = self.run_dir / "checkpoints"
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl = open(self.run_dir / "distribution.jsonl", "a")
+        if resume:
+            latest = self.checkpoints / "optimiser.pt"
+            if not latest.exists():
+                raise ServiceError(f"--resume: no optimiser checkpoint in {self.checkpoints}")
+            self.core.load_state_dict(torch.load(latest, weights_only=False))
+            self.trim_history()
+            log.info("resumed at version %d (epoch %d)", self.core.version, self.core.epoch)
         self.workers: set[str] = set()
         self.deferred: list[Event] = []
         self.busy = False
         self.last_state: bytes | None = None
         self.exit_code: int | None = None
         self.stop = StopFlag()
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.jsonl = open(self.run_dir / "distribution.jsonl", "a")
         keys = bus.keys
-        bus.subscribe(keys.episodes, "episode")
         bus.subscribe(keys.eval_results, "eval_result")
         bus.subscribe(keys.control, "control")
         bus.subscribe_liveliness(keys.live_workers, "worker")
@@ -70,10 +79,7 @@ class OptimiserService:
         if msg is None:
             return
         try:
-            if event.kind == "episode":
-                if not self.core.add_episode(msg):
-                    self.bus.count_reject("episode", "duplicate", f"episode {msg['slot']}/{msg['index']} seen before")
-            elif event.kind == "eval_result":
+            if event.kind == "eval_result":
                 if not self.core.add_eval_result(msg):
                     self.bus.count_reject("eval_result", "stale", f"result for request {msg['request']}")
             elif event.kind == "control":
@@ -99,16 +105,28 @@ class OptimiserService:
             self.answer(self.deferred.pop(0))
 
     # --- the outer loop --------------------------------------------------------------------
-    def wait_for_episodes(self, count: int) -> None:
-        pump_until(self.bus, self.handle, lambda: self.core.episodes_total >= count, self.config.round_timeout_s,
-                   f"{count - self.core.episodes_total} episode summaries", self.stop)
+    def follow(self, req: dict) -> None:
+        """Match the learner: a learner resumed from an older checkpoint takes us back to the
+        checkpoint of the same version (each is taken at the start of an outer iteration)."""
+        core = self.core
+        core.incarnation = req["incarnation"]
+        if core.allocation is not None and req["version"] < core.allocation["valid_from_version"]:
+            path = self.checkpoints / f"optimiser-v{req['version']:08d}.pt"
+            if not path.exists():
+                raise ServiceError(f"the learner asks for version {req['version']} but the optimiser is at "
+                                   f"{core.version} and has no checkpoint of that version")
+            core.load_state_dict(torch.load(path, weights_only=False))
+            self.trim_history()
+            log.info("followed the learner back to version %d", req["version"])
 
     def allocation_for(self, req: dict) -> dict:
         core = self.core
+        self.follow(req)
+        episodes = core.episodes_of(req)
+        core.observe(episodes)
         if core.needs_new_epoch(req["version"]):
             if core.allocation is not None:
-                self.wait_for_episodes(req["episodes"])
-                info = core.end_outer_iteration(req["step"], req["version"])
+                info = core.end_outer_iteration(req["step"], req["version"], episodes)
                 if info.get("stepped"):
                     log.info("mixture update %d at step %d: loss %.4f over %d episodes", core.n_updates,
                              req["step"], info["loss"], info["n_episodes"])
@@ -126,12 +144,12 @@ class OptimiserService:
 
     def final_report(self, req: dict) -> dict:
         if self.core.final_report is None:
-            self.wait_for_episodes(req["episodes"])
+            self.follow(req)
+            self.core.observe(self.core.episodes_of(req))
             self.core.step, self.core.version = req["step"], req["version"]
             self.evaluate(final=True)
             self.core.finish_final_evaluation()
             self.publish_state()
-            self.checkpoint()
         return self.core.final_report
 
     def evaluate(self, final: bool) -> None:
@@ -151,6 +169,22 @@ class OptimiserService:
         pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
                    "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0)
 
+    def trim_history(self) -> None:
+        """After going back to a checkpoint, drop the states published after it: they will be
+        published again, and distribution.jsonl should read as one run."""
+        path = self.run_dir / "distribution.jsonl"
+        self.jsonl.close()
+        if path.exists():
+            kept = []
+            for line in path.read_text().splitlines(keepends=True):
+                try:
+                    if json.loads(line)["version"] <= self.core.version:
+                        kept.append(line)
+                except (ValueError, KeyError):
+                    break  # a line cut short by a kill ends what we keep
+            atomic_write_text(path, "".join(kept))
+        self.jsonl = open(path, "a")
+
     # --- publishing ------------------------------------------------------------------------
     def publish_state(self) -> None:
         state = self.core.distribution_state()
@@ -166,7 +200,13 @@ class OptimiserService:
             event.query.drop()
 
     def checkpoint(self) -> None:
-        atomic_torch_save(self.core.state_dict(), self.run_dir / "checkpoints" / "optimiser.pt")
+        """At the start of an outer iteration: the latest, plus one per version for `follow`."""
+        state = self.core.state_dict()
+        atomic_torch_save(state, self.checkpoints / f"optimiser-v{self.core.version:08d}.pt")
+        atomic_torch_save(state, self.checkpoints / "optimiser.pt")
+        keep = max(self.config.checkpoint_every // self.config.n_inner + 3, 4)
+        for old in sorted(self.checkpoints.glob("optimiser-v*.pt"))[:-keep]:
+            old.unlink(missing_ok=True)
 
     def run(self) -> int:
         while self.exit_code is None:
@@ -184,12 +224,17 @@ class OptimiserService:
 def main(argv: list[str] | None = None) -> None:
     p = service_arguments("coaegis design optimiser: owns the design mixture and the outer loop")
     p.add_argument("--run-dir", required=True, help="where distribution.jsonl and checkpoints go")
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's last checkpoint")
     args = p.parse_args(argv)
     setup_logging("optimiser", args.log_level)
     config = load_config(args)
     torch.set_num_threads(1)
     bus = open_bus(args)
-    service = OptimiserService(config, bus, Path(args.run_dir))
+    try:
+        service = OptimiserService(config, bus, Path(args.run_dir), resume=args.resume)
+    except ServiceError as exc:
+        bus.close()
+        sys.exit(f"error: {exc}")
     try:
         code = service.run()
     except ServiceError as exc:

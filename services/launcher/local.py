@@ -114,9 +114,13 @@ class Progress:
             self.bar.close()
 
 
+MAX_WORKER_RESTARTS = 3
+
+
 def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_id: str | None = None,
-              progress: bool = True, startup_timeout: float = 120.0) -> int:
-    """Run a study with `workers` rollout workers; returns the exit code."""
+              progress: bool = True, startup_timeout: float = 120.0, resume: bool = False) -> int:
+    """Run a study with `workers` rollout workers; returns the exit code. With `resume`, the
+    learner and the optimiser continue from the run directory's checkpoints."""
     import zenoh  # noqa: F401  (fail here, before any child starts, if Zenoh is missing)
 
     from services.bus import zenoh_config
@@ -125,19 +129,27 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "config.toml"
-    atomic_write_text(config_path, to_toml(config))
+    if not resume:
+        atomic_write_text(config_path, to_toml(config))
+        atomic_write_text(run_dir / "run.json", json.dumps({"run": run_id}) + "\n")
     hub = f"tcp/127.0.0.1:{free_port()}"
+    atomic_write_text(run_dir / "hub.txt", hub + "\n")  # where a monitor can join this run
     py = [sys.executable, "-m"]
     common_args = ["--run", run_id, "--config", str(config_path)]
+    again = ["--resume"] if resume else []
     children = [Child("design-optimiser", py + ["services.design_optimiser", *common_args, "--listen", hub,
-                                                "--run-dir", str(run_dir)], run_dir / "logs" / "optimiser.log")]
+                                                "--run-dir", str(run_dir), *again], run_dir / "logs" / "optimiser.log")]
     children.append(Child("learner", py + ["services.learner", *common_args, "--connect", hub, "--run-dir",
                                            str(run_dir), "--min-workers", str(workers), "--startup-timeout",
-                                           str(startup_timeout)], run_dir / "logs" / "learner.log"))
-    for i in range(workers):
-        children.append(Child(f"rollout-worker-{i}", py + ["services.rollout_worker", *common_args, "--connect", hub,
-                                                           "--worker-id", f"worker-{i:03d}"],
-                              run_dir / "logs" / f"worker-{i:03d}.log"))
+                                           str(startup_timeout), *again], run_dir / "logs" / "learner.log"))
+
+    def worker(i: int, attempt: int = 0) -> Child:
+        wid = f"worker-{i:03d}" + (f"r{attempt}" if attempt else "")
+        return Child(f"rollout-worker-{i}", py + ["services.rollout_worker", *common_args, "--connect", hub,
+                                                  "--worker-id", wid], run_dir / "logs" / f"{wid}.log")
+
+    children += [worker(i) for i in range(workers)]
+    restarts = [0] * workers
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     print(f"run {run_id}: {config.case} mode={config.mode} seed={config.seed} steps={config.total_steps:,} "
           f"workers={workers}\nrun directory: {run_dir}", file=sys.stderr, flush=True)
@@ -166,6 +178,17 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
                 print("\ninterrupted: stopping every process", file=sys.stderr)
                 code = 130
                 break
+            # A lost worker costs its slots a restart, not the run: the learner reassigns them, and
+            # we start a replacement (under a new id) so the run keeps its worker count.
+            for j, c in enumerate(children[2:]):
+                if c.proc.poll() not in (None, 0) and learner.proc.poll() is None \
+                        and restarts[j] < MAX_WORKER_RESTARTS:
+                    restarts[j] += 1
+                    print(f"\n{c.name} exited with code {c.proc.returncode}; its slots go to the other workers; "
+                          f"starting a replacement ({restarts[j]}/{MAX_WORKER_RESTARTS})", file=sys.stderr)
+                    c.log_file.close()
+                    children[2 + j] = worker(j, restarts[j])
+                    children[2 + j].start(env)
             failed = [c for c in children if c.proc.poll() not in (None, 0)]
             # Others exit 0 once the learner says stop; only one that does so long before the learner is wrong.
             early = [c for c in children if c is not learner and c.proc.poll() == 0 and learner.proc.poll() is None]
@@ -175,6 +198,9 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
                 c = (failed or early)[0]
                 print(f"\nerror: {c.name} exited with code {c.proc.returncode} (log {c.log_path}):\n{c.tail()}",
                       file=sys.stderr)
+                if c.name in ("learner", "design-optimiser"):
+                    print(f"the run can continue from its last checkpoint: coaegis run --resume {run_dir}",
+                          file=sys.stderr)
                 code = 1
                 break
             if learner.proc.poll() == 0:

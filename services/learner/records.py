@@ -7,13 +7,20 @@ from pathlib import Path
 
 from tensorboardX import SummaryWriter
 
+from common.atomic_io import atomic_write_text
+
 
 class RunRecorder:
     """Appends one metrics row per PPO update; the CSV columns are fixed by the first row."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, resume_step: int | None = None):
         run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = run_dir / "metrics.csv"
+        if resume_step is not None and self.csv_path.exists():
+            # Rows written after the checkpoint we resume from will be written again.
+            lines = self.csv_path.read_text().splitlines(keepends=True)
+            kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= resume_step]
+            atomic_write_text(self.csv_path, "".join(kept))
         self._file = open(self.csv_path, "a", newline="")
         self._writer: csv.DictWriter | None = None
         self.tb = SummaryWriter(str(run_dir / "tb"))

@@ -33,10 +33,20 @@ log = logging.getLogger("coaegis.learner")
 
 
 class LearnerService:
-    def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, min_workers: int, startup_timeout: float):
+    def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, min_workers: int, startup_timeout: float,
+                 resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
         self.case = get_case(config.case)
         self.core = LearnerCore(config, self.case)
+        self.checkpoint_path = self.run_dir / "checkpoints" / "learner.pt"
+        self.resumed = resume
+        if resume:
+            if not self.checkpoint_path.exists():
+                raise ServiceError(f"--resume: no learner checkpoint at {self.checkpoint_path}")
+            self.core.load_checkpoint(self.checkpoint_path)
+            log.info("resumed at version %d, step %d", self.core.version, self.core.step)
+        self.start_step = self.core.step
+        self.weights_payload = self.round_payload = b""
         self.min_workers, self.startup_timeout = min_workers, startup_timeout
         self.workers: set[str] = set()
         self.optimiser_alive = False
@@ -52,12 +62,15 @@ class LearnerService:
         if event.type == "live":
             if event.kind == "worker":
                 worker = self.bus.keys.worker_from_key(event.key)
-                (self.workers.add if event.alive else self.workers.discard)(worker)
-                if not event.alive and worker in self.core.missing_workers():
-                    raise ServiceError(f"rollout worker {worker} was lost in the middle of round {self.core.version}")
+                if event.alive:
+                    self.workers.add(worker)
+                else:
+                    self.workers.discard(worker)
+                    log.warning("rollout worker %s lost (%d live)", worker, len(self.workers))
+                self.revise_round()
             elif event.kind == "optimiser":
                 if self.optimiser_alive and not event.alive:
-                    raise ServiceError("the design optimiser was lost")
+                    log.warning("the design optimiser was lost; waiting for it to come back")
                 self.optimiser_alive = event.alive
             return
         if event.kind == "fragment":
@@ -69,32 +82,72 @@ class LearnerService:
             except FragmentRejected as exc:
                 self.bus.count_reject("fragment", exc.reason, str(exc))
 
+    def revise_round(self) -> None:
+        """Give the unfinished slots of lost workers to the live ones (a revised round message)."""
+        if self.core.plan is None or not self.workers:
+            return
+        revised = self.core.reassign(sorted(self.workers))
+        if revised is not None:
+            log.warning("round %d revision %d: slots reassigned to %s", revised["version"], revised["revision"],
+                        {w: len(s) for w, s in revised["assignment"].items()})
+            self.round_payload = messages.encode("round", revised)
+            self.bus.put_bytes(self.bus.keys.round, self.round_payload)
+
+    def wait_for_round(self) -> None:
+        """Until every slot's fragment is in. Re-sends weights and round while waiting; with no
+        live worker it waits (saying so every 10 s) up to peer_wait_s for one to join."""
+        cfg, keys = self.config, self.bus.keys
+        last_progress, last_done, last_note = time.monotonic(), -1, 0.0
+        resend_at = time.monotonic() + 5.0
+        while not self.core.round_complete:
+            if self.stop.set:
+                raise ServiceError("stopped by signal")
+            now = time.monotonic()
+            done = int(self.core.done.sum())
+            if done != last_done:
+                last_done, last_progress = done, now
+            limit = cfg.round_timeout_s if self.workers else cfg.peer_wait_s
+            if now - last_progress > limit:
+                raise ServiceError(f"round {self.core.version}: no progress for {limit:.0f} s "
+                                   f"(waiting for {self.core.missing_workers()}, {len(self.workers)} live)")
+            if not self.workers and now - last_note > 10.0:
+                last_note = now
+                log.warning("no live rollout worker; waiting for one to join (round %d)", self.core.version)
+            if now >= resend_at:
+                self.bus.put_bytes(keys.weights, self.weights_payload)
+                self.bus.put_bytes(keys.round, self.round_payload)
+                resend_at = now + 5.0
+            event = self.bus.next_event(timeout=0.05)
+            if event is not None:
+                self.handle(event)
+
     # --- the run ---------------------------------------------------------------------------
     def run(self) -> dict:
         keys, cfg = self.bus.keys, self.config
         pump_until(self.bus, self.handle, lambda: self.optimiser_alive and len(self.workers) >= self.min_workers,
                    self.startup_timeout, f"the design optimiser and {self.min_workers} rollout worker(s)", self.stop)
-        log.info("starting: %d worker(s) live, %d rounds of %d x %d steps", len(self.workers), cfg.num_rounds,
-                 cfg.n_step, cfg.n_env)
-        recorder = RunRecorder(self.run_dir)
+        log.info("starting at step %d: %d worker(s) live, %d rounds of %d x %d steps", self.core.step,
+                 len(self.workers), cfg.num_rounds, cfg.n_step, cfg.n_env)
+        recorder = RunRecorder(self.run_dir, resume_step=self.core.step if self.resumed else None)
         started = time.monotonic()
         wait_s = 0.0
+        last_checkpoint = self.core.version
         try:
             while not self.core.finished:
                 t0 = time.monotonic()
-                weights = messages.encode("weights", self.core.weights_message())
-                self.bus.put_bytes(keys.weights, weights)
+                self.weights_payload = messages.encode("weights", self.core.weights_message())
+                self.bus.put_bytes(keys.weights, self.weights_payload)
                 allocation = self.request("allocation", keys.rpc_allocation, "allocation")
-                round_msg = messages.encode("round", self.core.plan_round(sorted(self.workers), allocation))
-                self.bus.put_bytes(keys.round, round_msg)
-
-                def resend() -> None:
-                    self.bus.put_bytes(keys.weights, weights)
-                    self.bus.put_bytes(keys.round, round_msg)
-
-                pump_until(self.bus, self.handle, lambda: self.core.round_complete, cfg.round_timeout_s,
-                           f"round {self.core.version} fragments from {self.core.missing_workers()}", self.stop,
-                           on_idle=resend, idle_every=5.0)
+                # Checkpoint only where the optimiser has one too: the start of an outer iteration.
+                at_epoch_start = allocation["valid_from_version"] == self.core.version
+                if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
+                    self.core.checkpoint(self.checkpoint_path)
+                    last_checkpoint = self.core.version
+                while not self.workers:
+                    self.wait_for_worker()
+                self.round_payload = messages.encode("round", self.core.plan_round(sorted(self.workers), allocation))
+                self.bus.put_bytes(keys.round, self.round_payload)
+                self.wait_for_round()
                 t1 = time.monotonic()
                 wait_s += t1 - t0
                 stats = self.core.update()
@@ -105,17 +158,15 @@ class LearnerService:
                 self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
                                                        "values": {k: float(v) for k, v in stats.items()}},
                              droppable=True)
-                if self.core.version % cfg.checkpoint_every == 0:
-                    self.core.checkpoint(self.run_dir / "checkpoints" / "learner.pt")
-            self.bus.put_bytes(keys.weights, messages.encode("weights", self.core.weights_message()))
+            self.weights_payload = messages.encode("weights", self.core.weights_message())
+            self.bus.put_bytes(keys.weights, self.weights_payload)
             report = self.request("finish", keys.rpc_finish, "final_report")
             wall = time.monotonic() - started
-            self.core.checkpoint(self.run_dir / "checkpoints" / "learner.pt")
             summary = {
                 "run": keys.run, "case": cfg.case, "mode": cfg.mode, "seed": cfg.seed,
                 "total_steps": self.core.step, "policy_updates": self.core.version,
-                "wall_time_s": wall, "steps_per_s": self.core.step / wall,
-                "bus_wait_s": wait_s, "workers": len(self.workers),
+                "wall_time_s": wall, "steps_per_s": (self.core.step - self.start_step) / wall,
+                "bus_wait_s": wait_s, "workers": len(self.workers), "resumed": self.resumed,
                 "final_mean_return_100": float(sum(self.core.recent_returns) / max(len(self.core.recent_returns), 1)),
                 "final_components": report["components"], "best_design": report["best_design"],
                 "best_eval_return": report["best_eval_return"],
@@ -128,21 +179,40 @@ class LearnerService:
         finally:
             recorder.close()
 
+    def wait_for_worker(self) -> None:
+        deadline, last_note = time.monotonic() + self.config.peer_wait_s, 0.0
+        while not self.workers:
+            if time.monotonic() > deadline or self.stop.set:
+                raise ServiceError(f"no rollout worker joined within {self.config.peer_wait_s:.0f} s")
+            if time.monotonic() - last_note > 10.0:
+                last_note = time.monotonic()
+                log.warning("no live rollout worker; waiting for one to join")
+            event = self.bus.next_event(timeout=0.1)
+            if event is not None:
+                self.handle(event)
+
     def request(self, kind: str, key: str, reply_kind: str) -> dict:
-        """Ask the optimiser (allocation for this version, or the final report), retrying until
-        it answers or the round timeout passes."""
-        fields = {"version": self.core.version, "step": self.core.step, "episodes": self.core.episodes}
-        deadline = time.monotonic() + self.config.round_timeout_s
+        """Ask the optimiser (allocation for this version, or the final report). Retries while it
+        is alive but slow (up to round_timeout_s) and while it is gone (up to peer_wait_s)."""
+        fields = {"version": self.core.version, "step": self.core.step, "incarnation": self.core.incarnation,
+                  **self.core.episodes_message()}
+        last_answer_or_alive = time.monotonic()
+        last_note = 0.0
         while True:
             reply = self.bus.request(key, f"{kind}_request", fields, reply_kind,
-                                     timeout=max(deadline - time.monotonic(), 1.0))
+                                     timeout=self.config.round_timeout_s if self.optimiser_alive else 2.0)
             if reply is not None:
                 return reply
-            if time.monotonic() > deadline or self.stop.set:
-                raise ServiceError(f"the design optimiser did not answer the {kind} request for version "
-                                   f"{self.core.version}")
             while (event := self.bus.next_event(0.0)) is not None:
                 self.handle(event)
+            now = time.monotonic()
+            limit = self.config.round_timeout_s if self.optimiser_alive else self.config.peer_wait_s
+            if now - last_answer_or_alive > limit or self.stop.set:
+                raise ServiceError(f"the design optimiser did not answer the {kind} request for version "
+                                   f"{self.core.version} within {limit:.0f} s")
+            if not self.optimiser_alive and now - last_note > 10.0:
+                last_note = now
+                log.warning("waiting for the design optimiser (for the %s of version %d)", kind, self.core.version)
             time.sleep(0.2)
 
 
@@ -151,13 +221,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run-dir", required=True, help="where metrics, checkpoints and summary.json go")
     p.add_argument("--min-workers", type=int, default=1, help="wait for this many rollout workers before starting")
     p.add_argument("--startup-timeout", type=float, default=120.0)
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's last checkpoint")
     args = p.parse_args(argv)
     setup_logging("learner", args.log_level)
     config = load_config(args)
     torch.set_num_threads(1)
     bus = open_bus(args)
     try:
-        LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout).run()
+        LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout, args.resume).run()
     except ServiceError as exc:
         log.error("%s", exc)
         try:

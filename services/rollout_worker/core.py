@@ -18,55 +18,62 @@ from common.ppo import Policy, policy_from_state
 ENV_STREAM, NOISE_STREAM = 0, 1
 
 
+class SlotGroup:
+    """Slots that joined this worker together, stepped by one batched simulator.
+
+    Every slot of a group starts a fresh episode when the group is made, from a seed that
+    depends only on (run seed, slot, epoch, the version it was made at), so where a slot runs
+    never changes what it does. Rows that leave the worker mid-epoch stay in the simulator but
+    are no longer stepped for a round or reported (they end with the epoch).
+    """
+
+    def __init__(self, worker: "WorkerCore", slots: np.ndarray, alloc: dict, version: int):
+        case, seed = worker.case, worker.config.seed
+        generation = alloc["epoch"] if version == alloc["valid_from_version"] else 1_000_000 + version
+        self.slots = np.array(sorted(int(x) for x in slots), np.int32)
+        n = len(self.slots)
+        self.sim = case.make_batch(n, [slot_seed(seed, int(x), ENV_STREAM, generation) for x in self.slots])
+        self.designs = alloc["designs"][self.slots].astype(np.float64)
+        self.components = alloc["components"][self.slots].astype(np.int32)
+        rows = np.arange(n)
+        self.sim.set_designs(rows, self.designs)
+        self.obs = self.sim.reset(rows)
+        self.designs_norm = worker.space.normalise(self.designs).astype(np.float32)
+        self.episode_return = np.zeros(n)
+        self.episode_length = np.zeros(n, np.int64)
+        self.active = np.ones(n, bool)
+
+
 class WorkerCore:
     def __init__(self, worker_id: str, config: RunConfig, case: CaseSpec):
         self.worker_id, self.config, self.case = worker_id, config, case
         self.space = case.design_space
-        self.slots = np.zeros(0, np.int32)  # global slot ids this worker steps, ascending
-        self.sim = None
-        self.generation = -1  # version at which the current slot set was assigned
-        self.last_version = -1  # last round stepped
-        self.last_output: tuple[dict, list[dict]] | None = None
+        self.groups: list[SlotGroup] = []
+        self.epoch = -1
+        self.incarnation = ""  # the learner process whose versions we follow
+        self.done: dict[int, set[int]] = {}  # version -> slots already stepped for it
+        self.outputs: dict[tuple[int, tuple[int, ...]], tuple[dict, list[dict]]] = {}
+        self.episode_index: dict[int, int] = {}
         self.policy: Policy | None = None
         self.policy_version = -1
         self.eval_cache: dict[int, dict] = {}
 
-    # --- slots -----------------------------------------------------------------------------
-    def _take_slots(self, slots: np.ndarray, version: int) -> None:
-        """(Re)build the simulator for a new slot set; every slot starts a fresh episode."""
-        self.slots = np.array(sorted(int(s) for s in slots), np.int32)
-        self.generation = version
-        seed = self.config.seed
-        env_seeds = [slot_seed(seed, int(s), ENV_STREAM, version) for s in self.slots]
-        self.sim = self.case.make_batch(len(self.slots), env_seeds)
-        self.noise_rngs = [np.random.default_rng(slot_seed(seed, int(s), NOISE_STREAM, version)) for s in self.slots]
-        n = len(self.slots)
-        self.slot_epoch = np.full(n, -1)
-        self.designs = np.zeros((n, self.space.dim))
-        self.components = np.full(n, -1, np.int32)
-        self.obs = np.zeros((n, self.case.obs_dim), np.float32)
-        self.episode_return = np.zeros(n)
-        self.episode_length = np.zeros(n, np.int64)
-        self.episode_index = np.zeros(n, np.int64)
+    @property
+    def slots(self) -> np.ndarray:
+        """Global slot ids this worker currently steps."""
+        active = [g.slots[g.active] for g in self.groups]
+        return np.sort(np.concatenate(active)) if active else np.zeros(0, np.int32)
 
-    def _apply_allocation(self, epoch: int, designs: np.ndarray, components: np.ndarray) -> None:
-        """Slots whose design changed reset; their in-flight episodes are dropped (never reported)."""
-        mine_designs, mine_components = designs[self.slots], components[self.slots]
-        changed = np.flatnonzero((self.slot_epoch < 0) | (mine_designs != self.designs).any(axis=1)
-                                 | (mine_components != self.components))
-        self.slot_epoch[:] = epoch
-        if changed.size == 0:
-            return
-        self.designs[changed] = mine_designs[changed]
-        self.components[changed] = mine_components[changed]
-        self.sim.set_designs(changed, self.designs[changed])
-        self.obs[changed] = self.sim.reset(changed)
-        self.episode_return[changed] = 0.0
-        self.episode_length[changed] = 0
+    def _follow(self, incarnation: str) -> None:
+        """A restarted learner (resumed from a checkpoint) counts versions again from there."""
+        if incarnation != self.incarnation:
+            self.incarnation, self.policy_version, self.policy = incarnation, -1, None
+            self.groups, self.epoch, self.done, self.outputs = [], -1, {}, {}
 
     # --- weights and rounds ----------------------------------------------------------------
     def handle_weights(self, msg: dict) -> None:
         """Adopt a newer policy version; raises ValueError when the tensors do not fit our network."""
+        self._follow(msg["incarnation"])
         if msg["version"] <= self.policy_version:
             return
         try:
@@ -76,93 +83,124 @@ class WorkerCore:
             raise ValueError(f"weights v{msg['version']} do not fit this case's network: {exc}") from None
         self.policy_version = msg["version"]
 
-    def handle_round(self, msg: dict) -> tuple[dict, list[dict]] | None:
-        """Step this worker's slots for the round in `msg`; returns (fragment, episodes), or None
-        when the round does not involve this worker or its weights have not arrived yet (the
-        caller keeps the round and retries). A repeated round returns the cached output."""
-        version = msg["version"]
-        if version == self.last_version:
-            return self.last_output
-        if version < self.last_version or version != self.policy_version:
-            return None
-        slots = msg["assignment"].get(self.worker_id)
-        if slots is None or len(slots) == 0:
-            self.last_version, self.last_output = version, None
-            return None
-        if self.sim is None or not np.array_equal(np.sort(slots), self.slots):
-            self._take_slots(slots, version)
-        alloc = msg["allocation"]
-        self._apply_allocation(alloc["epoch"], alloc["designs"], alloc["components"])
-        output = self._rollout(version, alloc["epoch"], msg["n_steps"])
-        self.last_version, self.last_output = version, output
-        return output
+    def handle_round(self, msg: dict) -> list[tuple[dict, list[dict]]] | None:
+        """Step the slots this round assigns to us that we have not stepped for its version yet.
 
-    def _rollout(self, version: int, epoch: int, T: int) -> tuple[dict, list[dict]]:
-        n, obs_dim, act_dim = len(self.slots), self.case.obs_dim, self.case.act_dim
-        designs_norm = self.space.normalise(self.designs).astype(np.float32)
-        noise = np.stack([rng.standard_normal((T, act_dim)) for rng in self.noise_rngs], axis=1)
-        buf_obs = np.zeros((T, n, obs_dim), np.float32)
-        buf_actions = np.zeros((T, n, act_dim), np.float32)
-        buf_logprobs = np.zeros((T, n), np.float32)
-        buf_rewards = np.zeros((T, n), np.float64)
-        buf_term = np.zeros((T, n), bool)
-        buf_trunc = np.zeros((T, n), bool)
-        buf_values = np.zeros((T, n), np.float32)
-        buf_bootstrap = np.zeros((T, n), np.float32)
-        episode_returns: list[float] = []
-        episodes: list[dict] = []
+        Returns a list of (fragment, episodes) — one per piece of work, a repeated round gives
+        the cached pieces again — or None while the round's weights have not arrived (the caller
+        keeps the round and retries)."""
+        if msg["incarnation"] != self.incarnation or msg["version"] != self.policy_version:
+            return None
+        version, alloc = msg["version"], msg["allocation"]
+        target = {int(x) for x in msg["assignment"].get(self.worker_id, ())}
+        done = self.done.setdefault(version, set())
+        for old in [v for v in self.done if v < version]:
+            del self.done[old]
+            self.outputs = {k: o for k, o in self.outputs.items() if k[0] >= version}
+        if alloc["epoch"] != self.epoch or (version == alloc["valid_from_version"] and not done):
+            self.groups, self.epoch = [], alloc["epoch"]  # every slot restarts at an epoch start
+        todo = sorted(target - done)
+        if todo:
+            self._regroup(np.array(todo, np.int32), alloc, version, first_piece=not done)
+            output = self._rollout(version, alloc["epoch"], msg["n_steps"], np.array(todo, np.int32))
+            self.outputs[(version, tuple(todo))] = output
+            done.update(todo)
+        return [o for k, o in sorted(self.outputs.items()) if k[0] == version and set(k[1]) <= target]
+
+    def _regroup(self, todo: np.ndarray, alloc: dict, version: int, first_piece: bool) -> None:
+        """Make every slot in `todo` an active row of some group; deactivate rows no longer ours."""
+        wanted = set(todo.tolist())
+        if first_piece:  # a normal round: what we hold and what we are given must match
+            for g in self.groups:
+                g.active &= np.isin(g.slots, todo)
+        held = {int(x) for g in self.groups for x in g.slots[g.active]}
+        new = sorted(wanted - held)
+        if new:
+            self.groups.append(SlotGroup(self, np.array(new, np.int32), alloc, version))
+
+    def _rollout(self, version: int, epoch: int, T: int, todo: np.ndarray) -> tuple[dict, list[dict]]:
+        """Step every active row of the groups holding `todo` for T steps with policy `version`."""
+        groups = [g for g in self.groups if np.isin(g.slots[g.active], todo).any()]
+        order = np.concatenate([g.slots[g.active] for g in groups])
+        if not np.array_equal(np.sort(order), todo):
+            raise RuntimeError(f"worker groups {order.tolist()} do not match the work {todo.tolist()}")
+        n, obs_dim, act_dim = len(order), self.case.obs_dim, self.case.act_dim
+        # Action noise per (slot, version): a slot's actions do not depend on the worker it runs on.
+        noise = np.stack([np.random.default_rng(slot_seed(self.config.seed, int(x), NOISE_STREAM, version))
+                          .standard_normal((T, act_dim)) for x in order], axis=1)
+        designs_norm = np.concatenate([g.designs_norm[g.active] for g in groups])
+        buf = {
+            "obs": np.zeros((T, n, obs_dim), np.float32), "actions": np.zeros((T, n, act_dim), np.float32),
+            "logprobs": np.zeros((T, n), np.float32), "rewards": np.zeros((T, n), np.float64),
+            "terminations": np.zeros((T, n), bool), "truncations": np.zeros((T, n), bool),
+            "values": np.zeros((T, n), np.float32), "bootstrap_values": np.zeros((T, n), np.float32),
+        }
+        ep_slots, ep_indices, ep_returns, ep_lengths, episodes = [], [], [], [], []
+        bounds = np.cumsum([0] + [int(g.active.sum()) for g in groups])
         policy_s = sim_s = 0.0
         for t in range(T):
             t0 = time.perf_counter()
-            actions, logprobs, values = self._act(self.obs, designs_norm, noise[t])
+            obs = np.concatenate([g.obs[g.active] for g in groups])
+            actions, logprobs, values = self._act(order, obs, designs_norm, noise[t])
             t1 = time.perf_counter()
-            buf_obs[t], buf_actions[t], buf_logprobs[t], buf_values[t] = self.obs, actions, logprobs, values
-            next_obs, rewards, terminated, truncated, final_obs = self.sim.step(np.clip(actions, -1.0, 1.0))
+            buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, actions, logprobs, values
+            finals = []
+            for g, lo, hi in zip(groups, bounds[:-1], bounds[1:]):
+                full = np.zeros((len(g.slots), act_dim))
+                full[g.active] = np.clip(actions[lo:hi], -1.0, 1.0)
+                g.obs, rewards, terminated, truncated, final_obs = g.sim.step(full)
+                buf["rewards"][t, lo:hi] = rewards[g.active]
+                buf["terminations"][t, lo:hi] = terminated[g.active]
+                buf["truncations"][t, lo:hi] = truncated[g.active]
+                finals.append(final_obs[g.active])
+                g.episode_return += rewards
+                g.episode_length += 1
+                for i in np.flatnonzero((terminated | truncated) & g.active):
+                    slot = int(g.slots[i])
+                    index = self.episode_index.get(slot, 0)
+                    self.episode_index[slot] = index + 1
+                    ep_slots.append(slot), ep_indices.append(index)
+                    ep_returns.append(float(g.episode_return[i])), ep_lengths.append(int(g.episode_length[i]))
+                    episodes.append({"worker": self.worker_id, "slot": slot, "index": index, "epoch": epoch,
+                                     "version": version, "component": int(g.components[i]),
+                                     "design": g.designs[i].astype(np.float64), "return": float(g.episode_return[i]),
+                                     "length": int(g.episode_length[i])})
+                g.episode_return[terminated | truncated] = 0.0
+                g.episode_length[terminated | truncated] = 0
             t2 = time.perf_counter()
             policy_s, sim_s = policy_s + (t1 - t0), sim_s + (t2 - t1)
-            buf_rewards[t], buf_term[t], buf_trunc[t] = rewards, terminated, truncated
-            if truncated.any():  # time limit: bootstrap from where the episode would have continued
-                cut = np.flatnonzero(truncated & ~terminated)
-                buf_bootstrap[t, cut] = self._value(final_obs, designs_norm)[cut]
-            self.episode_return += rewards
-            self.episode_length += 1
-            for i in np.flatnonzero(terminated | truncated):
-                episode_returns.append(float(self.episode_return[i]))
-                episodes.append({
-                    "worker": self.worker_id, "slot": int(self.slots[i]), "index": int(self.episode_index[i]),
-                    "epoch": epoch, "version": version, "component": int(self.components[i]),
-                    "design": self.designs[i].astype(np.float64), "return": float(self.episode_return[i]),
-                    "length": int(self.episode_length[i]),
-                })
-                self.episode_index[i] += 1
-                self.episode_return[i], self.episode_length[i] = 0.0, 0
-            self.obs = next_obs
-        fragment = {
-            "worker": self.worker_id, "version": version, "epoch": epoch,
+            cut = buf["truncations"][t] & ~buf["terminations"][t]
+            if cut.any():  # time limit: bootstrap from where the episode would have continued
+                buf["bootstrap_values"][t, cut] = self._value(order, np.concatenate(finals), designs_norm)[cut]
+        last_obs = np.concatenate([g.obs[g.active] for g in groups])
+        last_values = self._value(order, last_obs, designs_norm).astype(np.float32)
+        # Ship the slots in ascending order.
+        perm = np.argsort(order, kind="stable")
+        fragment = {name: a[:, perm] for name, a in buf.items()}
+        fragment.update({
+            "worker": self.worker_id, "incarnation": self.incarnation, "version": version, "epoch": epoch,
             "n_steps": T, "n_slots": n, "obs_dim": obs_dim, "act_dim": act_dim, "design_dim": self.space.dim,
-            "slots": self.slots, "designs": designs_norm, "obs": buf_obs, "actions": buf_actions,
-            "logprobs": buf_logprobs, "rewards": buf_rewards, "terminations": buf_term, "truncations": buf_trunc,
-            "values": buf_values, "bootstrap_values": buf_bootstrap,
-            "last_values": self._value(self.obs, designs_norm).astype(np.float32),
-            "episode_returns": np.array(episode_returns, np.float64),
+            "slots": order[perm].astype(np.int32), "designs": designs_norm[perm], "last_values": last_values[perm],
+            "episode_slots": np.array(ep_slots, np.int32), "episode_indices": np.array(ep_indices, np.int64),
+            "episode_returns": np.array(ep_returns, np.float64), "episode_lengths": np.array(ep_lengths, np.int32),
             "sim_s": sim_s, "policy_s": policy_s,
-        }
+        })
         return fragment, episodes
 
     # Network passes are padded to all n_env slots, each at its global index: the batch then has
     # the same shape on every worker, so a slot's floats do not depend on how many workers share
     # the run (a matrix product's rounding can depend on its row count).
-    def _pad(self, rows: np.ndarray) -> np.ndarray:
+    def _pad(self, slots: np.ndarray, rows: np.ndarray) -> np.ndarray:
         full = np.zeros((self.config.n_env, *rows.shape[1:]), rows.dtype)
-        full[self.slots] = rows
+        full[slots] = rows
         return full
 
-    def _act(self, obs, designs_norm, noise):
-        a, lp, v = self.policy.act(self._pad(obs), self._pad(designs_norm), self._pad(noise))
-        return a[self.slots], lp[self.slots], v[self.slots]
+    def _act(self, slots, obs, designs_norm, noise):
+        a, lp, v = self.policy.act(self._pad(slots, obs), self._pad(slots, designs_norm), self._pad(slots, noise))
+        return a[slots], lp[slots], v[slots]
 
-    def _value(self, obs, designs_norm):
-        return self.policy.value(self._pad(obs), self._pad(designs_norm))[self.slots]
+    def _value(self, slots, obs, designs_norm):
+        return self.policy.value(self._pad(slots, obs), self._pad(slots, designs_norm))[slots]
 
     # --- evaluation ------------------------------------------------------------------------
     def handle_eval(self, request: dict) -> dict | None:
@@ -170,7 +208,8 @@ class WorkerCore:
         if request["request"] in self.eval_cache:
             return self.eval_cache[request["request"]]
         items = request["assignment"].get(self.worker_id)
-        if items is None or len(items) == 0 or self.policy_version != request["version"]:
+        if items is None or len(items) == 0 or self.policy_version != request["version"] \
+                or request["incarnation"] != self.incarnation:
             return None  # not ours, or our weights are not that version yet (the caller retries)
         returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items], request["seeds"][items],
                                             rows=items, n_rows=len(request["designs"]))

@@ -79,17 +79,14 @@ class WorkerService:
     def try_work(self) -> None:
         keys = self.bus.keys
         if self.pending_round is not None:
-            version = self.pending_round["version"]
-            if version < self.core.policy_version and version != self.core.last_version:
-                self.pending_round = None  # superseded
-            elif version <= self.core.policy_version:
-                out = self.core.handle_round(self.pending_round)
-                self.pending_round = None
-                if out is not None:
-                    fragment, episodes = out
-                    for ep in episodes:
-                        self.bus.put(keys.episode(self.worker_id), "episode", ep)
-                    self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
+            outputs = self.core.handle_round(self.pending_round)
+            if outputs is not None or self.pending_round["incarnation"] != self.core.incarnation \
+                    or self.pending_round["version"] < self.core.policy_version:
+                self.pending_round = None  # done, or superseded
+            for fragment, episodes in outputs or []:
+                for ep in episodes:  # for monitors; the learner gets them inside the fragment
+                    self.bus.put(keys.episode(self.worker_id), "episode", ep, droppable=True)
+                self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
         if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
             request, self.pending_eval = self.pending_eval, None
             result = self.core.handle_eval(request)
