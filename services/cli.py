@@ -94,9 +94,6 @@ def resume_run(args: argparse.Namespace) -> int:
     if (run_dir / "summary.json").exists():
         print(f"error: --resume {run_dir}: the run has already finished (summary.json exists)", file=sys.stderr)
         return 2
-    if not (run_dir / "checkpoints" / "learner.pt").exists():
-        print(f"error: --resume {run_dir}: no learner checkpoint yet; start the run again instead", file=sys.stderr)
-        return 2
     from services.launcher.local import run_local
 
     return run_local(config, args.workers, run_dir, run_id=run_id, progress=not args.no_progress, resume=True)

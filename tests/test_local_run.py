@@ -176,32 +176,71 @@ def test_a_killed_worker_costs_slots_not_the_run(tmp_path):
     assert (run_dir / "logs" / "worker-001r1.log").exists()
 
 
-def test_learner_killed_and_resumed_gives_the_uninterrupted_result(short_run, tmp_path):
-    """SIGKILL the learner mid-run, then `coaegis run --resume`: the same summary numbers as the
-    uninterrupted run with the same seed (synchronous mode)."""
-    _, reference = short_run
-    run_dir = tmp_path / "resumed"
+def start_short_run(run_dir: Path, rows: int, *extra):
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--workers", "2", "--seed", "0",
-                             "--run-dir", str(run_dir), "--no-progress", *SHORT],
+                             "--run-dir", str(run_dir), "--no-progress", *SHORT, *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 90
-    while metric_rows(run_dir) < 5:
+    while metric_rows(run_dir) < rows:
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    learner = next(k for k in children_of(proc.pid) if "services.learner" in Path(f"/proc/{k}/cmdline").read_text())
-    os.kill(learner, signal.SIGKILL)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and "learner exited with code -9" in err and "--resume" in err
+    return proc
+
+
+def child_running(proc, module: str) -> int:
+    return next(k for k in children_of(proc.pid) if module in Path(f"/proc/{k}/cmdline").read_text())
+
+
+strip_volatile = lambda s: {k: v for k, v in s.items() if k not in VOLATILE | {"resumed"}}  # noqa: E731
+
+
+@pytest.mark.parametrize("module", ["services.learner", "services.design_optimiser"])
+def test_killed_learner_or_optimiser_restarts_from_checkpoints_with_the_same_result(short_run, tmp_path, module):
+    """SIGKILL the learner (or the optimiser) mid-run: the launcher restarts it with --resume, it
+    continues from its last checkpoint, and the summary equals the uninterrupted run's."""
+    _, reference = short_run
+    run_dir = tmp_path / "restarted"
+    proc = start_short_run(run_dir, 5)
+    os.kill(child_running(proc, module), signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert "exited with code -9" in err and "continuing from its last checkpoint" in err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert strip_volatile(summary) == strip_volatile(reference)
+    steps = [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
+    assert steps == list(range(2048, 16385, 2048))  # rows after a checkpoint are replaced, not repeated
+
+
+def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_run, tmp_path):
+    """SIGKILL the launcher: its children die with it (PDEATHSIG); `coaegis run --resume` then
+    finishes the run with the uninterrupted run's numbers."""
+    _, reference = short_run
+    run_dir = tmp_path / "resumed"
+    proc = start_short_run(run_dir, 5)
+    kids = children_of(proc.pid)
+    proc.kill()
+    proc.communicate(timeout=30)
+    deadline = time.monotonic() + 15
+    while any(alive(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [k for k in kids if alive(k)]
     assert not (run_dir / "summary.json").exists()
     result = coaegis("run", "--resume", str(run_dir), "--workers", "2", "--no-progress")
     assert result.returncode == 0, result.stderr[-3000:]
     resumed = json.loads((run_dir / "summary.json").read_text())
-    strip = lambda s: {k: v for k, v in s.items() if k not in VOLATILE | {"resumed"}}  # noqa: E731
     assert resumed["resumed"] is True
-    assert strip(resumed) == strip(reference)
-    steps = [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
-    assert steps == list(range(2048, 16385, 2048))  # rows after the checkpoint were replaced, not repeated
+    assert strip_volatile(resumed) == strip_volatile(reference)
+
+
+def test_ppf_case_runs_over_zenoh(tmp_path):
+    result = coaegis("run", "ppf", "--workers", "2", "--run-dir", str(tmp_path / "ppf"), "--no-progress",
+                     "--set", "n_env=4", "--set", "n_design=2", "--set", "n_inner=1", "--set", "n_freeze=1",
+                     "--set", "n_prune=1", "--set", "n_eval=2", "--total-steps", "4096")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((tmp_path / "ppf" / "summary.json").read_text())
+    assert summary["case"] == "ppf" and summary["total_steps"] == 4096
+    assert set(summary["best_design"]) == {"x_cg_w", "k_alpha", "k_beta"}
 
 
 def test_resume_refuses_what_it_cannot_continue(short_run, tmp_path):

@@ -49,7 +49,18 @@ def _smd() -> CaseSpec:
     )
 
 
-_REGISTRY: dict[str, Callable[[], CaseSpec]] = {"smd": _smd}
+def _ppf() -> CaseSpec:
+    from common.cases import ppf
+
+    batch = ppf.PitchPlungeFlapBatch
+    return CaseSpec(
+        name="ppf", title="pitch-plunge-flap aerofoil", design_space=ppf.PPF_DESIGN_SPACE,
+        obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=batch.episode_steps,
+        make_batch=lambda n, seeds: batch(n, seeds=list(seeds)),
+    )
+
+
+_REGISTRY: dict[str, Callable[[], CaseSpec]] = {"smd": _smd, "ppf": _ppf}
 
 
 def available_cases() -> list[str]:

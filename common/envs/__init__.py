@@ -3,9 +3,14 @@
 from gymnasium.envs.registration import register, registry
 
 SMD_ENV_ID = "coaegis/SpringMassDamper-v0"
+PPF_ENV_ID = "coaegis/PitchPlungeFlap-v0"
 
 # Guard: re-importing (e.g. module reload in tests or notebooks) must not re-register.
 if SMD_ENV_ID not in registry:
     # No max_episode_steps: the env truncates itself at params.episode_steps, and
     # a second TimeLimit would only duplicate that.
     register(id=SMD_ENV_ID, entry_point="common.envs.smd_env:SpringMassDamperEnv")
+
+if PPF_ENV_ID not in registry:
+    # Truncates itself at params.episode_steps, as above.
+    register(id=PPF_ENV_ID, entry_point="common.envs.ppf_env:PitchPlungeFlapEnv")

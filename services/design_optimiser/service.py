@@ -38,10 +38,8 @@ class OptimiserService:
         self.checkpoints = self.run_dir / "checkpoints"
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = open(self.run_dir / "distribution.jsonl", "a")
-        if resume:
-            latest = self.checkpoints / "optimiser.pt"
-            if not latest.exists():
-                raise ServiceError(f"--resume: no optimiser checkpoint in {self.checkpoints}")
+        latest = self.checkpoints / "optimiser.pt"
+        if resume and latest.exists():
             self.core.load_state_dict(torch.load(latest, weights_only=False))
             self.trim_history()
             log.info("resumed at version %d (epoch %d)", self.core.version, self.core.epoch)

@@ -1,9 +1,11 @@
 """`coaegis run`: the whole cluster as separate OS processes on this machine.
 
-The design optimiser listens on a free loopback port; the learner and the rollout workers
-connect to it as Zenoh peers (no router, multicast scouting off). The launcher opens its own
-peer session only to draw the progress bar. It stops every child at the end, on Ctrl-C, and
-as soon as any child fails, naming which.
+The launcher's own Zenoh peer session listens on a free loopback port; the design optimiser,
+the learner and the rollout workers connect to it as peers (no router, multicast scouting
+off) and gossip meshes them. It draws the progress bar from the metrics and distribution
+topics, restarts a child that dies (workers under a new id, the learner and the optimiser
+from their checkpoints, at most 3 times each), and stops every child at the end and on
+Ctrl-C, naming any that failed for good.
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ class Progress:
             self.bar.close()
 
 
-MAX_WORKER_RESTARTS = 3
+MAX_RESTARTS = 3
 
 
 def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_id: str | None = None,
@@ -136,20 +138,23 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
     atomic_write_text(run_dir / "hub.txt", hub + "\n")  # where a monitor can join this run
     py = [sys.executable, "-m"]
     common_args = ["--run", run_id, "--config", str(config_path)]
-    again = ["--resume"] if resume else []
-    children = [Child("design-optimiser", py + ["services.design_optimiser", *common_args, "--listen", hub,
-                                                "--run-dir", str(run_dir), *again], run_dir / "logs" / "optimiser.log")]
-    children.append(Child("learner", py + ["services.learner", *common_args, "--connect", hub, "--run-dir",
-                                           str(run_dir), "--min-workers", str(workers), "--startup-timeout",
-                                           str(startup_timeout), *again], run_dir / "logs" / "learner.log"))
+    def make(name: str, attempt: int) -> Child:
+        """A child process; restarts of the learner and the optimiser continue from checkpoints."""
+        again = ["--resume"] if resume or attempt else []
+        if name == "design-optimiser":
+            argv = ["services.design_optimiser", "--run-dir", str(run_dir), *again]
+            return Child(name, py + argv + common_args + ["--connect", hub], run_dir / "logs" / "optimiser.log")
+        if name == "learner":
+            argv = ["services.learner", "--run-dir", str(run_dir), "--min-workers", str(workers),
+                    "--startup-timeout", str(startup_timeout), *again]
+            return Child(name, py + argv + common_args + ["--connect", hub], run_dir / "logs" / "learner.log")
+        wid = f"worker-{int(name.rsplit('-', 1)[1]):03d}" + (f"r{attempt}" if attempt else "")
+        return Child(name, py + ["services.rollout_worker", *common_args, "--connect", hub, "--worker-id", wid],
+                     run_dir / "logs" / f"{wid}.log")
 
-    def worker(i: int, attempt: int = 0) -> Child:
-        wid = f"worker-{i:03d}" + (f"r{attempt}" if attempt else "")
-        return Child(f"rollout-worker-{i}", py + ["services.rollout_worker", *common_args, "--connect", hub,
-                                                  "--worker-id", wid], run_dir / "logs" / f"{wid}.log")
-
-    children += [worker(i) for i in range(workers)]
-    restarts = [0] * workers
+    names = ["design-optimiser", "learner"] + [f"rollout-worker-{i}" for i in range(workers)]
+    children = {name: make(name, 0) for name in names}
+    restarts = dict.fromkeys(names, 0)
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     print(f"run {run_id}: {config.case} mode={config.mode} seed={config.seed} steps={config.total_steps:,} "
           f"workers={workers}\nrun directory: {run_dir}", file=sys.stderr, flush=True)
@@ -161,51 +166,55 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
     session = None
     code = 1
     try:
-        children[0].start(env)
-        time.sleep(0.3)  # let the optimiser bind the hub port before peers dial it
-        for child in children[1:]:
-            child.start(env)
-        session = zenoh.open(zenoh_config(connect=[hub]))
+        # The launcher's own session is the rendezvous every child dials; gossip then meshes the
+        # peers, and a restarted child finds the others again through it.
+        session = zenoh.open(zenoh_config(listen=[hub]))
         from services.keys import Keys
 
         keys = Keys(run_id)
         subs = [session.declare_subscriber(keys.metrics, lambda s: bar.on_metrics(s.payload.to_bytes())),
                 session.declare_subscriber(keys.distribution, lambda s: bar.on_distribution(s.payload.to_bytes()))]
-        learner = children[1]
+        for child in children.values():
+            child.start(env)
         first_early = None
         while True:
             if interrupted:
                 print("\ninterrupted: stopping every process", file=sys.stderr)
                 code = 130
                 break
-            # A lost worker costs its slots a restart, not the run: the learner reassigns them, and
-            # we start a replacement (under a new id) so the run keeps its worker count.
-            for j, c in enumerate(children[2:]):
-                if c.proc.poll() not in (None, 0) and learner.proc.poll() is None \
-                        and restarts[j] < MAX_WORKER_RESTARTS:
-                    restarts[j] += 1
-                    print(f"\n{c.name} exited with code {c.proc.returncode}; its slots go to the other workers; "
-                          f"starting a replacement ({restarts[j]}/{MAX_WORKER_RESTARTS})", file=sys.stderr)
+            learner = children["learner"]
+            # Losing a process costs time, not the run: a worker's slots go to the others and a
+            # replacement starts under a new id; the learner and the optimiser restart from their
+            # checkpoints, and the run continues exactly where those left it.
+            for name, c in list(children.items()):
+                rc = c.proc.poll()
+                if rc not in (None, 0) and restarts[name] < MAX_RESTARTS and not (run_dir / "summary.json").exists():
+                    restarts[name] += 1
+                    what = ("its slots go to the other workers" if name.startswith("rollout")
+                            else "continuing from its last checkpoint")
+                    print(f"\n{name} exited with code {rc}; {what}; restarting it ({restarts[name]}/{MAX_RESTARTS})",
+                          file=sys.stderr)
                     c.log_file.close()
-                    children[2 + j] = worker(j, restarts[j])
-                    children[2 + j].start(env)
-            failed = [c for c in children if c.proc.poll() not in (None, 0)]
+                    children[name] = make(name, restarts[name])
+                    children[name].start(env)
+            learner = children["learner"]
+            failed = [c for c in children.values() if c.proc.poll() not in (None, 0)]
             # Others exit 0 once the learner says stop; only one that does so long before the learner is wrong.
-            early = [c for c in children if c is not learner and c.proc.poll() == 0 and learner.proc.poll() is None]
+            early = [c for c in children.values()
+                     if c is not learner and c.proc.poll() == 0 and learner.proc.poll() is None]
             if early and first_early is None:
                 first_early = time.monotonic()
             if failed or (early and time.monotonic() - first_early > 10.0):
                 c = (failed or early)[0]
                 print(f"\nerror: {c.name} exited with code {c.proc.returncode} (log {c.log_path}):\n{c.tail()}",
                       file=sys.stderr)
-                if c.name in ("learner", "design-optimiser"):
-                    print(f"the run can continue from its last checkpoint: coaegis run --resume {run_dir}",
-                          file=sys.stderr)
+                print(f"the run can continue from its last checkpoint: coaegis run --resume {run_dir}",
+                      file=sys.stderr)
                 code = 1
                 break
             if learner.proc.poll() == 0:
                 deadline = time.monotonic() + 20.0
-                while time.monotonic() < deadline and any(c.proc.poll() is None for c in children):
+                while time.monotonic() < deadline and any(c.proc.poll() is None for c in children.values()):
                     time.sleep(0.1)
                 code = 0 if (run_dir / "summary.json").exists() else 1
                 break
@@ -213,7 +222,7 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
         del subs
     finally:
         bar.close()
-        stop_children(children)
+        stop_children(list(children.values()))
         if session is not None:
             session.close()
         signal.signal(signal.SIGINT, previous)

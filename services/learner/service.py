@@ -40,11 +40,11 @@ class LearnerService:
         self.core = LearnerCore(config, self.case)
         self.checkpoint_path = self.run_dir / "checkpoints" / "learner.pt"
         self.resumed = resume
-        if resume:
-            if not self.checkpoint_path.exists():
-                raise ServiceError(f"--resume: no learner checkpoint at {self.checkpoint_path}")
+        if resume and self.checkpoint_path.exists():
             self.core.load_checkpoint(self.checkpoint_path)
             log.info("resumed at version %d, step %d", self.core.version, self.core.step)
+        elif resume:
+            log.info("--resume: no checkpoint yet, starting from the beginning")
         self.start_step = self.core.step
         self.weights_payload = self.round_payload = b""
         self.min_workers, self.startup_timeout = min_workers, startup_timeout

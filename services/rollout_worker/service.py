@@ -39,6 +39,8 @@ class WorkerService:
         self.pending_eval: dict | None = None
         self.learner_seen = False
         self.learner_lost_at: float | None = None
+        self.said_waiting = False
+        self.peer_wait_s = config.peer_wait_s
         self.exit_code: int | None = None
         self.stop = StopFlag()
         keys = bus.keys
@@ -52,7 +54,7 @@ class WorkerService:
     def handle(self, event: Event) -> None:
         if event.type == "live":
             if event.alive:
-                self.learner_seen, self.learner_lost_at = True, None
+                self.learner_seen, self.learner_lost_at, self.said_waiting = True, None, False
             elif self.learner_seen:
                 # The learner's token can vanish just before its final stop message arrives.
                 self.learner_lost_at = time.monotonic()
@@ -97,9 +99,14 @@ class WorkerService:
         while self.exit_code is None:
             if self.stop.set:
                 return 0
-            if self.learner_lost_at is not None and time.monotonic() - self.learner_lost_at > LEARNER_GRACE_S:
-                log.error("the learner was lost; stopping")
-                return 1
+            if self.learner_lost_at is not None:
+                gone = time.monotonic() - self.learner_lost_at
+                if gone > self.peer_wait_s:
+                    log.error("the learner has been gone for %.0f s; stopping", gone)
+                    return 1
+                if gone > LEARNER_GRACE_S and not self.said_waiting:
+                    self.said_waiting = True
+                    log.warning("the learner was lost; waiting up to %.0f s for it to come back", self.peer_wait_s)
             event = self.bus.next_event(timeout=0.5)
             if event is not None:
                 self.handle(event)

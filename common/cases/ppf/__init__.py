@@ -6,7 +6,13 @@ divergence and control-reversal speeds, root locus), `batch` (`PitchPlungeFlapBa
 Equations, parameter values and modelling choices: docs/cases.md, section Pitch-plunge-flap.
 """
 
-from common.cases.ppf.aero import WAGNER_JONES, AeroMatrices, aero_matrices, quasi_steady_stiffness, theodorsen_coefficients
+from common.cases.ppf.aero import (
+    WAGNER_JONES,
+    AeroMatrices,
+    aero_matrices,
+    quasi_steady_stiffness,
+    theodorsen_coefficients,
+)
 from common.cases.ppf.analysis import (
     critical_speed_history,
     critical_speeds,
@@ -19,7 +25,7 @@ from common.cases.ppf.analysis import (
     root_locus,
     steady_response,
 )
-from common.cases.ppf.batch import PitchPlungeFlapBatch, observation_bounds
+from common.cases.ppf.batch import OBS_NAMES, PitchPlungeFlapBatch, observation_bounds
 from common.cases.ppf.model import (
     PPF_DESIGN_SPACE,
     PPFParams,
@@ -37,7 +43,7 @@ __all__ = [
     "WAGNER_JONES", "AeroMatrices", "aero_matrices", "quasi_steady_stiffness", "theodorsen_coefficients",
     "critical_speed_history", "critical_speeds", "design_vector", "divergence_speed", "eigenvalues",
     "flutter_speeds", "reversal_numerator", "reversal_speed", "root_locus", "steady_response",
-    "PitchPlungeFlapBatch", "observation_bounds",
+    "OBS_NAMES", "PitchPlungeFlapBatch", "observation_bounds",
     "PPF_DESIGN_SPACE", "PPFParams", "check_designs", "continuous_matrices", "mass_matrix", "section_aero",
     "static_stiffness", "steady_aero_stiffness", "stiffness_matrix", "zoh_matrices",
 ]

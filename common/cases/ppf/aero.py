@@ -42,7 +42,11 @@ def theodorsen_coefficients(c_h: float, a: float) -> dict[str, float]:
     T = {}
     T["T1"] = -r * (2.0 + c * c) / 3.0 + c * ac
     T["T2"] = c * (1.0 - c * c) - r * (1.0 + c * c) * ac + c * ac * ac
-    T["T3"] = -(0.125 + c * c) * ac * ac + 0.25 * c * r * ac * (7.0 + 2.0 * c * c) - 0.125 * (1.0 - c * c) * (5.0 * c * c + 4.0)
+    T["T3"] = (
+        -(0.125 + c * c) * ac * ac
+        + 0.25 * c * r * ac * (7.0 + 2.0 * c * c)
+        - 0.125 * (1.0 - c * c) * (5.0 * c * c + 4.0)
+    )
     T["T4"] = -ac + c * r
     T["T5"] = -(1.0 - c * c) - ac * ac + 2.0 * c * r * ac
     T["T6"] = T["T2"]
@@ -66,7 +70,8 @@ class AeroMatrices:
     F  (3, 3)  aerodynamic stiffness per rho U^2 (column h is zero: plunge carries no steady load)
     W  (3, 6)  lag-state coupling per rho U^3
     W1 (6, 3)  lag-state input (ones), W2 (6, 6) lag-state decay per U, 1/m (diagonal, -eps_i / b)
-    Lag states w = [h_1, h_2, alpha_1, alpha_2, beta_1, beta_2], w_(j,i)(t) = int_0^t exp(-eps_i U (t - tau) / b) y_j(tau) d tau.
+    Lag states w = [h_1, h_2, alpha_1, alpha_2, beta_1, beta_2],
+    w_(j,i)(t) = int_0^t exp(-eps_i U (t - tau) / b) y_j(tau) d tau.
     """
 
     B: np.ndarray
@@ -77,7 +82,9 @@ class AeroMatrices:
     W2: np.ndarray
 
 
-def aero_matrices(b: float, a: float, c_h: float, wagner: tuple[float, float, float, float] = WAGNER_JONES) -> AeroMatrices:
+def aero_matrices(
+    b: float, a: float, c_h: float, wagner: tuple[float, float, float, float] = WAGNER_JONES
+) -> AeroMatrices:
     """Build B, D, F, W, W1, W2 for semi-chord b (m), elastic axis a and hinge c_h (semi-chords)."""
     T = theodorsen_coefficients(c_h, a)
     T1, T3, T4, T5, T7, T8, T9, T10, T11, T12, T13 = (

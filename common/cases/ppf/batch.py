@@ -16,7 +16,6 @@ from typing import Sequence
 import numpy as np
 
 from common.cases.ppf.model import N_STATE, PPF_DESIGN_SPACE, PPFParams, check_designs, zoh_matrices
-from common.cases.smd import sample_reference_schedule
 from common.design_space import DesignSpace
 
 OBS_NAMES = ("h", "alpha", "beta", "h_dot", "alpha_dot", "beta_dot", "h_ref", "airspeed", "h_err")
@@ -79,13 +78,32 @@ class PitchPlungeFlapBatch:
         self.airspeed = np.full(n, np.nan)  # airspeed of the running episode, m/s
         self.h_ref = np.zeros((n, T + 1))  # reference at t_k = k dt for the running episode
         self.t = np.zeros(n, dtype=np.int64)
-        self._G = np.zeros((N_STATE, N_STATE + 1, n))  # [Ad | Bd], slot-last
-        self._S = np.zeros((N_STATE + 1, n))  # [s; a], slot-last
-        self._S_next = np.zeros((N_STATE + 1, n))
+        # [Ad | Bd] and [s; a], slot-last. At least two columns: with a single column einsum
+        # would loop over j innermost and round differently, breaking the guarantee that a
+        # slot's trajectory does not depend on the batch it is in (the spare column stays zero).
+        width = max(n, 2)
+        self._G = np.zeros((N_STATE, N_STATE + 1, width))
+        self._S = np.zeros((N_STATE + 1, width))
+        self._S_next = np.zeros((N_STATE + 1, width))
         self._ready = np.zeros(n, dtype=bool)  # reset since construction
         self._stale = np.zeros(n, dtype=bool)  # design changed mid-episode, matrices not yet rebuilt
         self._rows = np.arange(n)
-        self._obs_low, self._obs_high = (b.astype(np.float32) for b in observation_bounds(self.params))
+        p = self.params
+        # Random draws of a reset: airspeed, y and y' noise, hold durations, hold levels
+        # (fixed count, enough even if every hold were tau_min, as in smd.sample_reference_schedule).
+        self._n_holds = int(np.floor(T * p.dt / p.tau_min)) + 1
+        nh = self._n_holds
+        low = np.concatenate([[p.u_min], np.full(6, -p.init_noise), np.full(nh, p.tau_min), np.full(nh, -p.h_ref_max)])
+        high = np.concatenate([[p.u_max], np.full(6, p.init_noise), np.full(nh, p.tau_max), np.full(nh, p.h_ref_max)])
+        self._draw_low, self._draw_span = low, high - low  # Generator.uniform(lo, hi) = lo + (hi - lo) random()
+        self._t_grid = np.arange(T + 1) * p.dt
+        self._ref = np.zeros(n)  # h_ref[slot, t[slot]]: the reference the slot currently observes
+        self._ref_base = self._rows * (T + 1)  # flat index of h_ref[slot, 0]
+        self._limits = np.array([[self.params.h_limit], [self.params.angle_limit], [self.params.angle_limit]])
+        low, high = observation_bounds(self.params)
+        # float32 bounds, the same numbers as the float32 Box of the Gymnasium wrapper
+        self._obs_low = low.astype(np.float32)[:, None]
+        self._obs_high = high.astype(np.float32)[:, None]
 
     # -- configuration -----------------------------------------------------
 
@@ -149,7 +167,7 @@ class PitchPlungeFlapBatch:
     @property
     def state(self) -> np.ndarray:
         """Copy of the states (n_slots, 12): [h, alpha, beta, h', alpha', beta', w1..w6]."""
-        return self._S[:N_STATE].T.copy()
+        return self._S[:N_STATE, : self.n_slots].T.copy()
 
     def transition_matrices(self, slots) -> tuple[np.ndarray, np.ndarray]:
         """(Ad (k, 12, 12), Bd (k, 12)) currently used by slots (rebuilding stale ones first)."""
@@ -162,37 +180,55 @@ class PitchPlungeFlapBatch:
     # -- episodes ----------------------------------------------------------
 
     def _observe(self, rows) -> np.ndarray:
-        S = self._S[:, rows]
-        ref = self.h_ref[rows, self.t[rows]]
-        obs = np.empty((S.shape[1], self.obs_dim), dtype=np.float32)
-        obs[:, :6] = S[:6].T
-        obs[:, 6] = ref
-        obs[:, 7] = self.airspeed[rows]
-        obs[:, 8] = ref - S[0]
-        return np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        """Observations of rows (an index array or a slice) as (k, 9) float32, clipped to the bounds.
+
+        Assembled slot-last and transposed once at the end (faster than working on (k, 9)).
+        Clipping in float32 with float32 bounds equals clipping in float64 and rounding.
+        """
+        S = self._S[:6, rows]
+        ref = self._ref[rows]
+        obs = np.empty((self.obs_dim, S.shape[1]), dtype=np.float32)
+        obs[:6] = S
+        obs[6] = ref
+        obs[7] = self.airspeed[rows]
+        np.subtract(ref, S[0], out=obs[8])
+        np.minimum(obs, self._obs_high, out=obs)
+        np.maximum(obs, self._obs_low, out=obs)
+        return np.ascontiguousarray(obs.T)
 
     def reset(self, slots) -> np.ndarray:
         """Start new episodes in slots: airspeed, initial state and reference schedule from each slot's RNG."""
         slots = self._check_slots(slots)
-        p = self.params
         missing = slots[np.isnan(self.designs[slots, 0])]
         if missing.size:
             raise RuntimeError(f"set_designs before reset; slots without a design: {missing.tolist()}")
-        init = np.zeros((N_STATE, len(slots)))
-        for k, slot in enumerate(slots):  # per-slot loop only at reset: each slot draws from its own stream
-            rng = self.rngs[slot]
-            drawn = rng.uniform(p.u_min, p.u_max)
-            fixed = self.fixed_airspeed[slot]
-            self.airspeed[slot] = drawn if math.isnan(fixed) else fixed
-            if p.init_noise > 0:
-                init[:6, k] = rng.uniform(-p.init_noise, p.init_noise, 6)
-            self.h_ref[slot], _, _ = sample_reference_schedule(
-                rng, self.episode_steps, p.dt, p.h_ref_max, p.tau_min, p.tau_max
-            )
+        return self._reset(slots)
+
+    def _reset(self, slots: np.ndarray) -> np.ndarray:
+        """reset() without validation (slots unique, in range, with designs)."""
+        # One draw per slot from its own stream, in the order airspeed, initial y and y' (6),
+        # hold durations, hold levels: the same numbers, in the same order, as
+        # rng.uniform(u_min, u_max), rng.uniform(-noise, noise, 6) and then
+        # smd.sample_reference_schedule (tested), but transformed for all slots at once.
+        nh = self._n_holds
+        R = np.empty((len(slots), 7 + 2 * nh))
+        for k, slot in enumerate(slots):  # the only per-slot loop: each slot draws from its own stream
+            self.rngs[slot].random(out=R[k])
+        R *= self._draw_span
+        R += self._draw_low
+        fixed = self.fixed_airspeed[slots]
+        self.airspeed[slots] = np.where(np.isnan(fixed), R[:, 0], fixed)
+        tau = np.zeros((len(slots), nh + 1))
+        np.cumsum(R[:, 7 : 7 + nh], axis=1, out=tau[:, 1:])
+        levels = R[:, 7 + nh :]
+        for k, slot in enumerate(slots):
+            hold = np.searchsorted(tau[k], self._t_grid, side="right") - 1
+            self.h_ref[slot] = levels[k, hold]
         self._rebuild(slots)
-        self._S[:N_STATE, slots] = init
-        self._S[N_STATE, slots] = 0.0
+        self._S[:6, slots] = R[:, 1:7].T
+        self._S[6:, slots] = 0.0  # lag states at rest, action slot cleared
         self.t[slots] = 0
+        self._ref[slots] = self.h_ref[slots, 0]
         self._ready[slots] = True
         return self._observe(slots)
 
@@ -207,33 +243,35 @@ class PitchPlungeFlapBatch:
         if not self._ready.all():
             raise RuntimeError(f"reset slots {np.flatnonzero(~self._ready).tolist()} before step")
         u = np.asarray(actions, dtype=np.float64).reshape(self.n_slots)
-        if not np.all(np.isfinite(u)):
+        if not math.isfinite(u.sum()) and not np.all(np.isfinite(u)):  # cheap test first
             raise ValueError("actions must be finite")
         if self._stale.any():
             self._rebuild(np.flatnonzero(self._stale))
         p = self.params
 
-        S = self._S
-        np.clip(u, -1.0, 1.0, out=S[N_STATE])
+        S, n = self._S, self.n_slots
+        np.maximum(np.minimum(u, 1.0), -1.0, out=S[N_STATE, :n])
         np.einsum("ijn,jn->in", self._G, S, out=self._S_next[:N_STATE])
         self._S, self._S_next = self._S_next, S
         S = self._S
-        h, alpha, beta, beta_dot = S[0], S[1], S[2], S[5]
+        beta_dot = S[5, :n]
 
         # The post-transition plunge is charged against the reference in force during the
         # step, the one the policy saw when choosing a.
-        err = np.abs(self.h_ref[self._rows, self.t] - h)
+        rewards = np.abs(self._ref - S[0, :n])
+        np.subtract(p.reward_offset, rewards, out=rewards)
+        rewards -= p.beta_dot_weight * (beta_dot * beta_dot)
         self.t += 1
-        rewards = p.reward_offset - err - p.beta_dot_weight * beta_dot * beta_dot
+        self._ref = self.h_ref.ravel().take(self._ref_base + self.t)
 
-        inside = (np.abs(h) <= p.h_limit) & (np.abs(alpha) <= p.angle_limit) & (np.abs(beta) <= p.angle_limit)
-        terminated = ~inside  # NaN counts as outside
+        inside = (np.abs(S[:3, :n]) <= self._limits).all(axis=0)  # NaN counts as outside
+        terminated = ~inside
         truncated = (self.t >= self.episode_steps) & inside
 
-        obs = self._observe(self._rows)
+        obs = self._observe(slice(0, n))
         final_obs = obs.copy()
         done = terminated | truncated
         if done.any():
             done_slots = np.flatnonzero(done)
-            obs[done_slots] = self.reset(done_slots)
+            obs[done_slots] = self._reset(done_slots)
         return obs, rewards, terminated, truncated, final_obs

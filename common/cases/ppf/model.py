@@ -57,7 +57,7 @@ class PPFParams:
       gyration_wing   radius of gyration of the main wing about its own cg, semi-chords
       gyration_flap   radius of gyration of the flap about its own cg, semi-chords
       k_h             plunge stiffness, N/m
-      c_h, c_alpha, c_beta   structural viscous damping, N s/m and N m s/rad
+      damping_h, damping_alpha, damping_beta   structural viscous damping, N s/m, N m s/rad, N m s/rad
       rho             air density, kg/m^3
       wagner          (psi1, psi2, eps1, eps2) of the two-term Wagner approximation
     Control and episodes
@@ -84,9 +84,9 @@ class PPFParams:
     gyration_wing: float = 1.5 / math.sqrt(12.0)
     gyration_flap: float = 0.5 / math.sqrt(12.0)
     k_h: float = 20.0
-    c_h: float = 0.0
-    c_alpha: float = 0.0
-    c_beta: float = 0.0
+    damping_h: float = 0.13
+    damping_alpha: float = 0.021
+    damping_beta: float = 0.0009
     rho: float = 1.225
     wagner: tuple[float, float, float, float] = WAGNER_JONES
 
@@ -115,7 +115,9 @@ class PPFParams:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPFParams.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("gyration_wing", "gyration_flap", "c_h", "c_alpha", "c_beta", "beta_dot_weight", "init_noise"):
+        non_negative = ("gyration_wing", "gyration_flap", "damping_h", "damping_alpha", "damping_beta",
+                        "beta_dot_weight", "init_noise")
+        for name in non_negative:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPFParams.{name} must be >= 0, got {getattr(self, name)!r}")
         if not -1.0 < self.hinge < 1.0:
@@ -212,8 +214,8 @@ def stiffness_matrix(k_alpha, k_beta, params: PPFParams) -> np.ndarray:
 
 
 def damping_matrix(params: PPFParams) -> np.ndarray:
-    """Structural damping C = diag(c_h, c_alpha, c_beta) (3, 3)."""
-    return np.diag([params.c_h, params.c_alpha, params.c_beta])
+    """Structural damping C = diag(damping_h, damping_alpha, damping_beta) (3, 3)."""
+    return np.diag([params.damping_h, params.damping_alpha, params.damping_beta])
 
 
 def _as_designs(designs) -> np.ndarray:
@@ -225,46 +227,55 @@ def _as_designs(designs) -> np.ndarray:
     return designs
 
 
+def _fill_state_space(out: np.ndarray, designs: np.ndarray, U: np.ndarray, params: PPFParams) -> None:
+    """Write [A | B] (n, 12, 13) into out[:, :12, :13] (out must be zero there beforehand)."""
+    p, ae = params, section_aero(params)
+    rho = p.rho
+    Ub = U[:, None, None]
+    M = mass_matrix(designs[:, 0], p) + rho * ae.B
+    # Minv [K | C | rho U^3 W | T_max e_beta] in one stacked product.
+    rhs = np.empty((len(U), 3, N_STATE + 1))
+    rhs[:, :, 0:3] = (rho * Ub**2) * ae.F
+    rhs[:, 0, 0] += p.k_h
+    rhs[:, 1, 1] += designs[:, 1]
+    rhs[:, 2, 2] += designs[:, 2]
+    rhs[:, :, 3:6] = (rho * Ub) * ae.D + damping_matrix(p)
+    rhs[:, :, 6:N_STATE] = (rho * Ub**3) * ae.W
+    rhs[:, :, N_STATE] = (0.0, 0.0, -p.t_max)  # the torque acts on the beta equation only
+    np.negative(np.linalg.solve(M, rhs), out=out[:, 3:6, :])
+    out[:, 0:3, 3:6] = np.eye(3)
+    out[:, 6:N_STATE, 0:3] = ae.W1
+    out[:, 6:N_STATE, 6:N_STATE] = Ub * ae.W2
+
+
 def continuous_matrices(designs, airspeeds, params: PPFParams) -> tuple[np.ndarray, np.ndarray]:
     """Continuous state space s' = A s + B a for n (design, airspeed) pairs.
 
     designs (n, 3) or (3,); airspeeds (n,) or scalar, m/s. s = [y, y', w] (12), a the
-    normalised action (torque T_max a). Returns A (n, 12, 12), B (n, 12) (B per unit action).
+    normalised action (torque T_max a). Returns A (n, 12, 12), B (n, 12) (B per unit action):
+
+        A = [[0, I, 0], [-M^-1 K, -M^-1 C, -M^-1 rho U^3 W], [W1, 0, U W2]],  B = [0, M^-1 [0, 0, T_max], 0]
+    with M = A_s + rho B_ae, K = E + rho U^2 F, C = C_s + rho U D.
     """
     designs = _as_designs(designs)
-    n = len(designs)
-    U = np.broadcast_to(np.asarray(airspeeds, dtype=np.float64), (n,))
-    p, ae = params, section_aero(params)
-    rho = p.rho
-    M = mass_matrix(designs[:, 0], p) + rho * ae.B
-    K = stiffness_matrix(designs[:, 1], designs[:, 2], p) + rho * U[:, None, None] ** 2 * ae.F
-    Cd = damping_matrix(p) + rho * U[:, None, None] * ae.D
-    Wu = rho * U[:, None, None] ** 3 * ae.W
-    Minv = np.linalg.inv(M)
-    A = np.zeros((n, N_STATE, N_STATE))
-    A[:, 0:3, 3:6] = np.eye(3)
-    A[:, 3:6, 0:3] = -(Minv @ K)
-    A[:, 3:6, 3:6] = -(Minv @ Cd)
-    A[:, 3:6, 6:] = -(Minv @ Wu)
-    A[:, 6:, 0:3] = ae.W1
-    A[:, 6:, 6:] = U[:, None, None] * ae.W2
-    B = np.zeros((n, N_STATE))
-    B[:, 3:6] = Minv[:, :, 2] * p.t_max  # the torque acts on the beta equation only
-    return A, B
+    U = np.array(np.broadcast_to(np.asarray(airspeeds, dtype=np.float64), (len(designs),)))
+    AB = np.zeros((len(designs), N_STATE, N_STATE + 1))
+    _fill_state_space(AB, designs, U, params)
+    return AB[:, :, :N_STATE], AB[:, :, N_STATE]
 
 
 def zoh_matrices(designs, airspeeds, params: PPFParams) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation over params.dt: s_{n+1} = Ad s_n + Bd a_n.
 
     expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, 1]] (augmented-matrix method, no inverse of A,
-    which is singular at divergence). Returns Ad (n, 12, 12), Bd (n, 12).
+    which is singular at divergence), by scipy.linalg.expm. Returns Ad (n, 12, 12), Bd (n, 12).
     """
-    A, B = continuous_matrices(designs, airspeeds, params)
-    n = len(A)
-    aug = np.zeros((n, N_STATE + 1, N_STATE + 1))
-    aug[:, :N_STATE, :N_STATE] = A
-    aug[:, :N_STATE, N_STATE] = B
-    E = scipy.linalg.expm(aug * params.dt)
+    designs = _as_designs(designs)
+    U = np.array(np.broadcast_to(np.asarray(airspeeds, dtype=np.float64), (len(designs),)))
+    aug = np.zeros((len(designs), N_STATE + 1, N_STATE + 1))
+    _fill_state_space(aug, designs, U, params)
+    aug *= params.dt
+    E = scipy.linalg.expm(aug)
     return E[:, :N_STATE, :N_STATE], E[:, :N_STATE, N_STATE]
 
 
