@@ -19,8 +19,9 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
-"""Hard cap on any message; the largest legitimate ones (fragments, weights) are far smaller."""
+MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
+"""Hard cap on any message. The largest legitimate ones, glider fragments of 128 slots x 512 steps,
+are about 10 MiB; Zenoh itself silently drops messages somewhere above 50 MiB."""
 
 _DTYPES = {"float32", "float64", "int32", "int64", "uint64", "bool"}
 

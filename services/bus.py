@@ -26,7 +26,7 @@ log = logging.getLogger("coaegis.bus")
 
 
 def zenoh_config(connect: list[str] | None = None, listen: list[str] | None = None, mode: str = "peer",
-                 lease_ms: int = 10_000, base_file: str | None = None) -> zenoh.Config:
+                 lease_ms: int = 3_000, base_file: str | None = None) -> zenoh.Config:
     """Peer or client config with multicast scouting off: peers find each other through the
     endpoints they are given (and gossip), never by shouting on the local network.
 

@@ -12,24 +12,7 @@ from pathlib import Path
 
 import pytest
 
-# A shortened study that still passes through the warm start, mixture updates and two prunes:
-# rounds of 8 slots x 256 steps (one full episode per slot per round), an outer iteration per
-# round, warm start of one round, evaluation and pruning every second outer iteration.
-SHORT = ["--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1",
-         "--set", "n_prune=2", "--set", "n_eval=4", "--set", "checkpoint_every=3", "--total-steps", "16384"]
-VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
-
-
-def coaegis(*args, timeout=180, **kwargs):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, **kwargs)
-
-
-def run_short(run_dir: Path, workers: int = 2, seed: int = 0, extra=()):
-    result = coaegis("run", "smd", "--workers", str(workers), "--seed", str(seed), "--run-dir", str(run_dir),
-                     "--no-progress", *SHORT, *extra)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return json.loads((run_dir / "summary.json").read_text())
+from runs import SHORT, VOLATILE, coaegis, run_short  # noqa: F401  (short_run comes from conftest)
 
 
 def tensorboard_tags(tb_dir: Path) -> set[str]:
@@ -46,12 +29,6 @@ def tensorboard_tags(tb_dir: Path) -> set[str]:
             tags.update(v.tag for v in event.summary.value)
             pos += 12 + length + 4
     return tags
-
-
-@pytest.fixture(scope="module")
-def short_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("runs") / "short"
-    return run_dir, run_short(run_dir)
 
 
 def test_run_directory_holds_everything(short_run):
@@ -167,7 +144,7 @@ def test_a_killed_worker_costs_slots_not_the_run(tmp_path):
     os.kill(worker, signal.SIGKILL)
     _, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-3000:]
-    assert "rollout-worker-1 exited with code -9" in err and "starting a replacement" in err
+    assert "rollout-worker-1 exited with code -9; its slots go to the other workers; restarting it" in err
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["total_steps"] == 81920
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))

@@ -217,6 +217,9 @@ class OptimiserService:
 
     def close(self) -> None:
         self.jsonl.close()
+        counts = self.bus.rejection_counts()
+        log.info("rejected messages: %s", counts or "none")
+        atomic_write_text(self.run_dir / "optimiser-rejections.json", json.dumps(counts, indent=2) + "\n")
 
 
 def main(argv: list[str] | None = None) -> None:

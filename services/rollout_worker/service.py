@@ -135,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         code = WorkerService(config, bus, worker_id).run()
     finally:
+        log.info("rejected messages: %s", bus.rejection_counts() or "none")
         bus.close()
     sys.exit(code)
 

@@ -1,0 +1,1 @@
+"""`coaegis monitor`: live web dashboard and terminal view of a run; see docs/architecture.md, section Monitor."""

@@ -1,0 +1,177 @@
+"""`coaegis report RUN_DIR [RUN_DIR ...]`: PNG figures of finished runs and a report.md beside them."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+from services.report import figures  # noqa: E402
+from services.report.data import RunData, RunDirError, load_run  # noqa: E402
+
+MAX_ANALYSED_STATES = 30  # critical speeds: states sampled evenly over the run (each mean costs a scan)
+
+
+def parse_steps(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        steps = sorted({int(x.replace("_", "")) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise SystemExit(f"error: --steps {text!r}: expected comma-separated step counts, e.g. 61440,184320")
+    if any(s < 0 for s in steps):
+        raise SystemExit("error: --steps: steps must be non-negative")
+    return steps
+
+
+def safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
+
+
+def _fmt(x, spec: str = ",.2f") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+class Report:
+    def __init__(self, runs: list[RunData], out: Path):
+        self.runs, self.out = runs, out
+        self.figures: list[tuple[str, str, str]] = []  # (section, file name, caption)
+        self.notes: list[str] = []
+
+    def add(self, section: str, fig, name: str, caption: str) -> None:
+        figures.save(fig, self.out / name)
+        self.figures.append((section, name, caption))
+
+    # --- figures ---------------------------------------------------------------------------
+    def reward(self) -> None:
+        with_metrics = [r for r in self.runs if "mean_return_100" in r.metrics]
+        if not with_metrics:
+            self.notes.append("reward curve skipped: no run has a metrics.csv with mean_return_100")
+            return
+        self.add("Reward curve", figures.reward_figure(with_metrics), "reward.png",
+                 "Mean episode return (last 100 episodes) vs environment steps; runs of one mode aggregated over "
+                 "seeds as mean ± 1 standard deviation.")
+
+    def landscapes(self, steps: list[int] | None) -> None:
+        for run in self.runs:
+            if not run.states:
+                self.notes.append(f"{run.run_id}: no distribution.jsonl, no design landscape")
+                continue
+            wanted = steps if steps is not None else [*run.prune_steps(), run.last_step]
+            done = set()
+            for step in wanted:
+                index = figures.state_at(run, step)
+                if index is None:
+                    self.notes.append(f"{run.run_id}: no distribution state at or after step {step:,} "
+                                      f"(the run ends at {run.last_step:,})")
+                    continue
+                if index in done:
+                    continue
+                done.add(index)
+                shown = int(run.states[index]["step"])
+                name = f"landscape_{safe_name(run.run_id)}_step{shown}.png"
+                self.add("Design landscapes", figures.landscape_figure(run, index), name,
+                         f"{run.run_id}: the design distribution at step {shown:,}"
+                         + (f" (requested {step:,})" if shown != step else "")
+                         + " — 1σ/2σ ellipses and means of the components, sampled designs coloured by return.")
+
+    def case_figures(self) -> None:
+        for run in self.runs:
+            if run.case == "ppf":
+                self.ppf(run)
+            elif run.case == "glider":
+                self.notes.append(f"{run.run_id}: the glider's 3-D flight path is not drawn — the glider case is "
+                                  "not implemented yet")
+
+    def ppf(self, run: RunData) -> None:
+        try:
+            analysis = importlib.import_module("common.cases.ppf.analysis")
+        except ImportError as exc:
+            self.notes.append(f"{run.run_id}: critical speeds and root locus skipped — common.cases.ppf is not "
+                              f"available ({exc})")
+            return
+        if run.states:
+            states = run.states
+            if len(states) > MAX_ANALYSED_STATES:
+                keep = sorted(set(round(i * (len(states) - 1) / (MAX_ANALYSED_STATES - 1))
+                                  for i in range(MAX_ANALYSED_STATES)))
+                states = [states[i] for i in keep]
+            history = analysis.critical_speed_history(states)
+            self.add("Pitch-plunge-flap", figures.critical_speed_figure(run, history),
+                     f"critical_speeds_{safe_name(run.run_id)}.png",
+                     f"{run.run_id}: flutter, divergence and control-reversal speeds of the live components' means "
+                     f"over the run ({len(states)} distribution states).")
+        design = (run.summary or {}).get("best_design")
+        if not design and run.states:
+            live = [c for c in run.states[-1]["components"] if c.get("live", True)]
+            if live:
+                design = dict(zip(run.states[-1]["space"]["names"], live[0]["mean"]))
+        if not design:
+            self.notes.append(f"{run.run_id}: no final design, no root locus")
+            return
+        speeds, eigenvalues = analysis.root_locus(design)
+        self.add("Pitch-plunge-flap", figures.root_locus_figure(run, design, speeds, eigenvalues),
+                 f"root_locus_{safe_name(run.run_id)}.png",
+                 f"{run.run_id}: root locus of the final design over airspeed {speeds[0]:g}–{speeds[-1]:g} m/s.")
+
+    # --- report.md -------------------------------------------------------------------------
+    def markdown(self) -> str:
+        lines = ["# coaegis report", "", f"{len(self.runs)} run(s), figures in this directory.", "", "## Runs", "",
+                 "| run | directory | case | mode | seed | steps | wall time [s] | final mean return (100) | "
+                 "best evaluation return | best design | final components |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in self.runs:
+            s = r.summary or {}
+            best = ", ".join(f"{k}={v:.4g}" for k, v in (s.get("best_design") or {}).items()) or "–"
+            lines.append(f"| {r.run_id} | `{r.path}` | {r.case} | {r.mode} | {r.seed} | "
+                         f"{_fmt(s.get('total_steps', r.total_steps), ',')} | {_fmt(s.get('wall_time_s'), '.1f')} | "
+                         f"{_fmt(s.get('final_mean_return_100'))} | {_fmt(s.get('best_eval_return'))} | {best} | "
+                         f"{len(s.get('final_components') or []) or '–'} |")
+        section = None
+        lines += ["", "## Figures"]
+        for sec, name, caption in self.figures:
+            if sec != section:
+                lines += ["", f"### {sec}"]
+                section = sec
+            lines += ["", f"![{name}]({name})", "", f"`{name}` — {caption}"]
+        if self.notes:
+            lines += ["", "## Notes", ""] + [f"- {n}" for n in self.notes]
+        return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="coaegis report", description="paper-style figures of finished runs")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p.add_argument("--out", metavar="DIR", help="output directory (default RUN_DIR/report for one run, ./report "
+                                                "for several)")
+    p.add_argument("--steps", help="steps of the design landscapes, e.g. 61440,184320 (default: every prune and "
+                                   "the end)")
+    args = p.parse_args(argv)
+    steps = parse_steps(args.steps)
+    try:
+        runs = [load_run(d) for d in args.run_dirs]
+    except RunDirError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    out = Path(args.out) if args.out else (runs[0].path / "report" if len(runs) == 1 else Path("report"))
+    out.mkdir(parents=True, exist_ok=True)
+    report = Report(runs, out)
+    report.reward()
+    report.landscapes(steps)
+    report.case_figures()
+    (out / "report.md").write_text(report.markdown())
+    for _, name, _ in report.figures:
+        print(out / name)
+    print(out / "report.md")
+    for note in report.notes:
+        print(f"note: {note}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

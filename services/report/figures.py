@@ -1,0 +1,236 @@
+"""Paper-style figures of finished runs, as pure functions: loaded data in, a matplotlib Figure out.
+
+Figures are built on `matplotlib.figure.Figure` (no pyplot, no global state) and saved with
+the Agg renderer at a fixed size (`DPI` and each function's figure size), so the same data give
+the same picture. Every axis carries its unit (from the distribution's `space.units`) and
+every figure names the run(s) it came from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from services.monitor.core import ellipse
+from services.report.data import RunData
+
+DPI = 100
+REWARD_SIZE = (10.0, 6.0)
+LANDSCAPE_SIZE_2D = (8.0, 6.5)
+CRITICAL_SIZE = (10.0, 6.0)
+LOCUS_SIZE = (8.0, 6.5)
+MODE_COLOURS = {"gmm": "#1f77b4", "uniform": "#ff7f0e", "fixed": "#2ca02c"}
+COMPONENT_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                     "#bcbd22", "#17becf"]
+
+
+def landscape_size(d: int) -> tuple[float, float]:
+    """Figure size (inches) of a design landscape over d parameters: one panel, or the pairwise grid."""
+    if d <= 2:
+        return LANDSCAPE_SIZE_2D
+    return (3.6 * (d - 1) + 1.6, 3.3 * (d - 1) + 1.0)
+
+
+def save(fig: Figure, path: str | Path) -> Path:
+    """PNG at exactly figsize x DPI pixels (no tight bounding box)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def axis_label(name: str, unit: str | None) -> str:
+    return f"{name} [{unit}]" if unit else name
+
+
+def _footer(fig: Figure, text: str) -> None:
+    fig.text(0.01, 0.005, text, fontsize=7, color="0.35", ha="left", va="bottom", wrap=True)
+
+
+# --- reward curves ---------------------------------------------------------------------------
+
+def reward_figure(runs: list[RunData], metric: str = "mean_return_100") -> Figure:
+    """Mean episode return vs steps; runs of the same case and mode are aggregated over seeds
+    (mean line, ±1 standard deviation band), each mode in its own colour."""
+    fig = Figure(figsize=REWARD_SIZE, dpi=DPI)
+    ax = fig.add_axes((0.09, 0.14, 0.88, 0.78))
+    groups: dict[tuple[str, str], list[RunData]] = defaultdict(list)
+    for run in runs:
+        if metric in run.metrics and run.metrics["step"].size:
+            groups[(run.case, run.mode)].append(run)
+    cases = sorted({case for case, _ in groups})
+    for i, ((case, mode), members) in enumerate(sorted(groups.items())):
+        colour = MODE_COLOURS.get(mode, COMPONENT_COLOURS[i % len(COMPONENT_COLOURS)])
+        seeds = ", ".join(str(r.seed) for r in members)
+        label = f"{mode}" + (f" ({case})" if len(cases) > 1 else "") + f" — {len(members)} seed(s): {seeds}"
+        if len(members) == 1:
+            r = members[0]
+            ax.plot(r.metrics["step"], r.metrics[metric], color=colour, lw=2, label=label)
+            continue
+        lo = max(float(r.metrics["step"].min()) for r in members)
+        hi = min(float(r.metrics["step"].max()) for r in members)
+        grid = np.unique(np.concatenate([r.metrics["step"] for r in members]))
+        grid = grid[(grid >= lo) & (grid <= hi)]
+        if grid.size == 0:
+            continue
+        ys = np.stack([np.interp(grid, r.metrics["step"], r.metrics[metric]) for r in members])
+        mean, std = ys.mean(axis=0), ys.std(axis=0)
+        ax.plot(grid, mean, color=colour, lw=2, label=label + " (mean)")
+        ax.fill_between(grid, mean - std, mean + std, color=colour, alpha=0.25, lw=0, label=f"{mode} ±1 std")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean episode return (last 100 episodes)")
+    ax.set_title(f"Reward curve — case {', '.join(cases) or '?'}")
+    ax.grid(True, alpha=0.3)
+    if groups:
+        ax.legend(loc="lower right", fontsize=9)
+    _footer(fig, "runs: " + "; ".join(r.run_id for r in runs))
+    return fig
+
+
+# --- design landscapes ---------------------------------------------------------------------
+
+def state_at(run: RunData, step: int) -> int | None:
+    """Index of the state shown for `step`: the last state published at the first step >= `step`
+    (at a prune that is the state after pruning); None when the run never got there."""
+    candidates = [i for i, s in enumerate(run.states) if int(s["step"]) >= step]
+    if not candidates:
+        return None
+    first = int(run.states[candidates[0]]["step"])
+    return max(i for i in candidates if int(run.states[i]["step"]) == first)
+
+
+def designs_for(run: RunData, index: int, limit: int = 1500) -> list[dict]:
+    """Designs sampled in the stage that ends at state `index`: since the previous prune (or the start)."""
+    step = int(run.states[index]["step"])
+    earlier = [p for p in run.prune_steps() if p < step]
+    since = earlier[-1] if earlier else -1
+    out = []
+    for s in run.states[: index + 1]:
+        if int(s["step"]) > since:
+            out.extend(d for d in (s.get("recent_designs") or []) if math.isfinite(d.get("return", math.nan)))
+    return out[-limit:]
+
+
+def landscape_figure(run: RunData, index: int) -> Figure:
+    """The mixture at state `index`: each component's 1σ and 2σ ellipse and mean (components
+    pruned at this step dashed and faded with their step, earlier ones faint), the designs
+    sampled in this stage coloured by episode return; a pairwise grid for more than two parameters."""
+    state = run.states[index]
+    space = state["space"]
+    names, units = space["names"], space.get("units") or [""] * len(space["names"])
+    d = len(names)
+    fig = Figure(figsize=landscape_size(d), dpi=DPI)
+    step = int(state["step"])
+    designs = designs_for(run, index)
+    returns = np.array([x["return"] for x in designs]) if designs else np.zeros(0)
+    vmin, vmax = (np.percentile(returns, [5, 95]) if returns.size else (0.0, 1.0))
+    if vmax <= vmin:
+        vmax = vmin + 1.0
+    pairs = [(0, 1)] if d == 2 else [(j, i) for i in range(1, d) for j in range(i)]
+    if d == 2:
+        axes = {(0, 1): fig.add_axes((0.11, 0.15, 0.68, 0.75))}
+        cax = fig.add_axes((0.83, 0.15, 0.03, 0.75))
+    else:
+        n = d - 1
+        gs = fig.add_gridspec(n, n, left=0.09, right=0.86, bottom=0.09, top=0.91, wspace=0.35, hspace=0.35)
+        axes = {(j, i): fig.add_subplot(gs[i - 1, j]) for (j, i) in pairs}
+        cax = fig.add_axes((0.89, 0.09, 0.02, 0.82))
+    scatter = None
+    for (xi, yi), ax in axes.items():
+        if designs:
+            pts = np.array([x["design"] for x in designs])
+            scatter = ax.scatter(pts[:, xi], pts[:, yi], c=returns, cmap="viridis", vmin=vmin, vmax=vmax, s=9,
+                                 zorder=1, linewidths=0)
+        for c in state["components"]:
+            mean = np.asarray(c["mean"], dtype=np.float64)
+            cov = np.asarray(c.get("cov") or np.zeros((d, d)), dtype=np.float64).reshape(d, d)
+            idx = [xi, yi]
+            m2, c2 = mean[idx], cov[np.ix_(idx, idx)]
+            colour = COMPONENT_COLOURS[int(c["id"]) % len(COMPONENT_COLOURS)]
+            pruned_here = not c.get("live", True) and c.get("pruned_at") == step
+            if c.get("live", True):
+                alpha, style, tag = 1.0, "-", f"c{c['id']}"
+            elif pruned_here:
+                alpha, style, tag = 0.45, "--", f"c{c['id']} pruned @ {step:,}"
+            else:
+                alpha, style, tag = 0.12, ":", None
+            for sigma, lw in ((1.0, 1.8), (2.0, 1.0)):
+                pts = np.array(ellipse(m2, c2, sigma))
+                ax.plot(pts[:, 0], pts[:, 1], style, color=colour, alpha=alpha * (1.0 if sigma == 1 else 0.6), lw=lw,
+                        zorder=2)
+            ax.plot([m2[0]], [m2[1]], "x", color=colour, alpha=alpha, ms=8, mew=2, zorder=3)
+            if tag:
+                ax.annotate(tag, (m2[0], m2[1]), xytext=(5, 5), textcoords="offset points", fontsize=8,
+                            color=colour, alpha=max(alpha, 0.7))
+        ax.set_xlim(space["lower"][xi], space["upper"][xi])
+        ax.set_ylim(space["lower"][yi], space["upper"][yi])
+        ax.set_xlabel(axis_label(names[xi], units[xi]))
+        ax.set_ylabel(axis_label(names[yi], units[yi]))
+        ax.grid(True, alpha=0.25)
+    if scatter is not None:
+        fig.colorbar(scatter, cax=cax, label="episode return")
+    else:
+        cax.set_axis_off()
+    n_live = sum(1 for c in state["components"] if c.get("live", True))
+    fig.suptitle(f"Design distribution at step {step:,} ({state['phase']}, {state['mode']}): {n_live} live "
+                 f"component(s), {len(designs)} sampled designs\n1σ (thick) and 2σ (thin) ellipses, × means",
+                 fontsize=10)
+    _footer(fig, f"run: {run.label} — {run.path}")
+    return fig
+
+
+# --- pitch-plunge-flap -------------------------------------------------------------------------
+
+def critical_speed_figure(run: RunData, history: list[dict]) -> Figure:
+    """Flutter (first onset), divergence and control-reversal speeds of every live component's
+    mean over the run (records of `common.cases.ppf.critical_speed_history`)."""
+    fig = Figure(figsize=CRITICAL_SIZE, dpi=DPI)
+    ax = fig.add_axes((0.09, 0.14, 0.7, 0.78))
+    by_comp: dict[int, list[dict]] = defaultdict(list)
+    for rec in history:
+        by_comp[int(rec["component"])].append(rec)
+    styles = {"flutter": "-", "divergence": "--", "reversal": ":"}
+    for cid, recs in sorted(by_comp.items()):
+        colour = COMPONENT_COLOURS[cid % len(COMPONENT_COLOURS)]
+        steps = [r["step"] for r in recs]
+        series = {
+            "flutter": [r["flutter"][0]["speed"] if r["flutter"] else np.nan for r in recs],
+            "divergence": [r["divergence"] if r["divergence"] is not None else np.nan for r in recs],
+            "reversal": [r["reversal"] if r["reversal"] is not None else np.nan for r in recs],
+        }
+        for kind, ys in series.items():
+            ax.plot(steps, ys, styles[kind], marker=".", color=colour, label=f"c{cid} {kind}")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("critical airspeed [m/s]")
+    ax.set_title("Critical speeds of the live components' means (flutter —, divergence --, reversal ··)")
+    ax.grid(True, alpha=0.3)
+    if by_comp:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, ncol=1)
+    _footer(fig, f"run: {run.label} — speeds above the scan limit are not drawn")
+    return fig
+
+
+def root_locus_figure(run: RunData, design: dict, speeds: np.ndarray, eigenvalues: np.ndarray) -> Figure:
+    """Eigenvalues of the final design over airspeed (upper half-plane), coloured by airspeed."""
+    fig = Figure(figsize=LOCUS_SIZE, dpi=DPI)
+    ax = fig.add_axes((0.11, 0.12, 0.68, 0.78))
+    cax = fig.add_axes((0.83, 0.12, 0.03, 0.78))
+    ev = np.asarray(eigenvalues)
+    u = np.repeat(np.asarray(speeds, dtype=np.float64)[:, None], ev.shape[1], axis=1)
+    upper = ev.imag >= 0
+    sc = ax.scatter(ev.real[upper], ev.imag[upper], c=u[upper], cmap="plasma", s=8)
+    ax.axvline(0.0, color="0.3", lw=0.8)
+    ax.set_xlabel("Re λ [1/s]")
+    ax.set_ylabel("Im λ [rad/s]")
+    where = ", ".join(f"{k}={v:.4g}" for k, v in design.items())
+    ax.set_title(f"Root locus of the final design ({where})", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    fig.colorbar(sc, cax=cax, label="airspeed [m/s]")
+    _footer(fig, f"run: {run.label}")
+    return fig

@@ -1,0 +1,142 @@
+"""A hostile peer for a live run: publishes broken, stale, duplicated and oversized messages on
+every topic of the run, and garbage queries on the optimiser's rpc keys.
+
+    python tests/fuzz_harness.py --run RUN_ID --connect tcp/127.0.0.1:PORT --stop-file RUN_DIR/summary.json
+
+Bounded: at most --max-messages messages and --seconds seconds. It never sends a well-formed
+message that a legitimate process could have sent (forging those is what authentication and
+access control are for, see docs/deploy.md); it does re-send real messages it captured, late
+(stale versions, duplicated and reordered fragments). Prints what it sent, per topic and variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import random
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import messages  # noqa: E402
+from services.bus import zenoh_config  # noqa: E402
+from services.keys import Keys  # noqa: E402
+
+
+def mutations(kind: str, captured: bytes | None, rng: random.Random) -> list[tuple[str, bytes]]:
+    """(variant, payload) pairs for one topic."""
+    out = [("random_bytes", rng.randbytes(rng.randint(1, 4096))),
+           ("wrong_shape", msgpack.packb([1, 2, {"schema": kind}])),
+           ("empty_map", msgpack.packb({})),
+           ("wrong_schema", msgpack.packb({"schema": "nonsense", "v": messages.SCHEMA_VERSION})),
+           ("wrong_version", msgpack.packb({"schema": kind, "v": 99}))]
+    if captured is None:
+        return out
+    raw = msgpack.unpackb(captured, raw=False, strict_map_key=False)
+    out.append(("truncated", captured[: max(len(captured) // 2, 1)]))
+    for name, value in list(raw.items()):
+        if isinstance(value, dict) and set(value) == {"dtype", "shape", "data"}:
+            a = np.frombuffer(value["data"], dtype=np.dtype(value["dtype"]).newbyteorder("<")).copy()
+            if a.dtype.kind == "f" and a.size:
+                bad = a.copy()
+                bad[rng.randrange(a.size)] = rng.choice([np.nan, np.inf, -np.inf])
+                out.append((f"non_finite:{name}", msgpack.packb({**raw, name: {**value, "data": bad.tobytes()}})))
+                out.append((f"wrong_dtype:{name}", msgpack.packb({**raw, name: {**value, "dtype": "int64"}})))
+            out.append((f"wrong_shape:{name}",
+                        msgpack.packb({**raw, name: {**value, "shape": [s + 1 for s in value["shape"]]}})))
+    if kind == "fragment":
+        d = raw["designs"]
+        far = np.full(int(np.prod(d["shape"])), 5.0, np.float32)
+        out.append(("design_out_of_bounds", msgpack.packb({**raw, "designs": {**d, "data": far.tobytes()}})))
+        for shift, name in ((-1, "stale_version"), (7, "future_version")):
+            if raw["version"] + shift >= 0:
+                out.append((name, msgpack.packb({**raw, "version": raw["version"] + shift})))
+        out.append(("duplicate", captured))
+    if "version" in raw and kind in ("weights", "round"):
+        out.append(("stale_version", msgpack.packb({**raw, "version": max(raw["version"] - 1, 0)})))
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--run", required=True)
+    p.add_argument("--connect", required=True)
+    p.add_argument("--stop-file", type=Path)
+    p.add_argument("--seconds", type=float, default=90.0)
+    p.add_argument("--max-messages", type=int, default=4000)
+    p.add_argument("--rate", type=float, default=60.0, help="messages per second")
+    p.add_argument("--huge-mib", type=int, default=40, help="size of the oversized payloads")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    rng = random.Random(args.seed)
+    keys = Keys(args.run)
+    session = zenoh.open(zenoh_config(connect=[args.connect]))
+    captured: dict[str, tuple[str, bytes]] = {}  # kind -> (key, payload) of the latest real message
+
+    def capture(kind):
+        def cb(sample):  # only real messages (we also hear our own junk on these keys)
+            payload = sample.payload.to_bytes()
+            try:
+                messages.decode(kind, payload)
+            except messages.MessageError:
+                return
+            captured[kind] = (str(sample.key_expr), payload)
+        return cb
+
+    subs = [session.declare_subscriber(keys.fragments, capture("fragment")),
+            session.declare_subscriber(keys.weights, capture("weights")),
+            session.declare_subscriber(keys.round, capture("round"))]
+    topics = {
+        "weights": [keys.weights], "round": [keys.round], "eval_request": [keys.eval_request],
+        "control": [keys.control], "fragment": [keys.fragment("fuzz")], "episode": [keys.episode("fuzz")],
+        "eval_result": [keys.eval_result("fuzz")], "metrics": [keys.metrics], "distribution": [keys.distribution],
+        "allocation": [keys.allocation],
+    }
+    sent: collections.Counter[str] = collections.Counter()
+    turn: collections.Counter[str] = collections.Counter()
+    deadline = time.monotonic() + args.seconds
+    huge_done = set()
+    held_back: list[tuple[str, bytes]] = []  # real fragments re-sent later, out of order
+    while time.monotonic() < deadline and sum(sent.values()) < args.max_messages:
+        if args.stop_file is not None and args.stop_file.exists():
+            break
+        kind = rng.choice(sorted(topics) + ["rpc"] + ["fragment"] * 4)  # fragments matter most
+        if kind == "rpc":
+            payload = rng.choice([rng.randbytes(64), msgpack.packb({"schema": "allocation_request", "v": 1})])
+            for _ in session.get(rng.choice([keys.rpc_allocation, keys.rpc_finish]), payload=payload, timeout=0.5):
+                pass
+            sent["rpc/garbage_query"] += 1
+        else:
+            key_payload = captured.get(kind)
+            if kind == "fragment" and key_payload is not None:
+                held_back.append(key_payload)
+            variants = mutations(kind, key_payload[1] if key_payload else None, rng)
+            turn[kind] += 1  # cycle through the variants, so each one is sent
+            variant, payload = variants[turn[kind] % len(variants)]
+            key = rng.choice(topics[kind] + ([key_payload[0]] if key_payload else []))
+            if kind == "fragment" and variant == "duplicate" and len(held_back) > 3:
+                key, payload = held_back.pop(rng.randrange(len(held_back) - 1))  # an older one: reordered
+                variant = "reordered"
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            sent[f"{kind}/{variant.split(':')[0]}"] += 1
+            if kind in ("fragment", "weights") and kind not in huge_done and key_payload is not None:
+                huge_done.add(kind)
+                session.put(key, b"\x00" * (args.huge_mib << 20), congestion_control=zenoh.CongestionControl.BLOCK)
+                sent[f"{kind}/huge"] += 1
+        time.sleep(1.0 / args.rate)
+    for s in subs:
+        s.undeclare()
+    session.close()
+    for name, count in sorted(sent.items()):
+        print(f"{name} {count}")
+    print(f"total {sum(sent.values())}")
+
+
+if __name__ == "__main__":
+    main()

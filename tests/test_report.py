@@ -1,0 +1,200 @@
+"""`coaegis report` on real runs of a tiny study (two seeds x two modes), and the ppf figures on a
+synthetic pitch-plunge-flap run directory (3 design parameters: the pairwise grid)."""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.report import figures
+from services.report.cli import main as report_main
+from services.report.data import load_run
+
+TINY = ["--workers", "1", "--no-progress", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
+        "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=2", "--total-steps", "8192"]
+STUDY = [(mode, seed) for mode in ("gmm", "uniform") for seed in (0, 1)]
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR", f"{path} is not a PNG"
+    return struct.unpack(">II", data[16:24])
+
+
+def pixels(size_in: tuple[float, float]) -> tuple[int, int]:
+    return round(size_in[0] * figures.DPI), round(size_in[1] * figures.DPI)
+
+
+def figure_text(fig) -> str:
+    return "\n".join(t.get_text() for t in fig.texts)
+
+
+def report(*args: str) -> subprocess.CompletedProcess:
+    """`coaegis report` as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "services.cli", "report", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def report_here(capsys, *args: str) -> tuple[int, str, str]:
+    """The same command in this process (no second matplotlib start-up): (exit code, stdout, stderr)."""
+    code = 0
+    try:
+        report_main(list(args))
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory) -> dict[tuple[str, int], Path]:
+    """The four runs, started together (each is mostly process start-up on two cores)."""
+    base = tmp_path_factory.mktemp("study")
+    dirs = {(mode, seed): base / f"{mode}-s{seed}" for mode, seed in STUDY}
+    procs = {key: subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--mode", key[0], "--seed",
+                                    str(key[1]), "--run-dir", str(d), *TINY],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for key, d in dirs.items()}
+    for key, proc in procs.items():
+        _, err = proc.communicate(timeout=240)
+        assert proc.returncode == 0, f"{key}: {err[-2000:]}"
+    return dirs
+
+
+def test_report_of_a_study_writes_every_figure(study, tmp_path):
+    out = tmp_path / "report"
+    result = report(*map(str, study.values()), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    runs = {key: load_run(d) for key, d in study.items()}
+    expected = {"reward.png": pixels(figures.REWARD_SIZE)}
+    for (mode, seed), run in runs.items():
+        # default landscapes: every prune (gmm prunes at step 4096 here) and the end
+        steps = [4096, 8192] if mode == "gmm" else [8192]
+        assert run.prune_steps() == steps[:-1]
+        for step in steps:
+            expected[f"landscape_{run.run_id}_step{step}.png"] = pixels(figures.LANDSCAPE_SIZE_2D)
+    written = sorted(p.name for p in out.glob("*.png"))
+    assert written == sorted(expected)
+    for name, size in expected.items():
+        path = out / name
+        assert path.stat().st_size > 20_000, name  # a drawn figure, not a blank canvas
+        assert png_size(path) == size, name
+        assert str(path) in result.stdout
+    md = (out / "report.md").read_text()
+    for name in expected:
+        assert f"![{name}]({name})" in md
+    for run in runs.values():
+        assert f"| {run.run_id} |" in md and f"{run.summary['best_eval_return']:,.2f}" in md
+    assert "| gmm |" in md and "| uniform |" in md
+
+
+def test_reward_curve_aggregates_seeds_per_mode(study):
+    runs = [load_run(d) for d in study.values()]
+    fig = figures.reward_figure(runs)
+    ax = fig.axes[0]
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert any(lbl.startswith("gmm — 2 seed(s): 0, 1") for lbl in labels), labels
+    assert any(lbl.startswith("uniform — 2 seed(s): 0, 1") for lbl in labels), labels
+    assert len(ax.collections) == 2  # one band per mode
+    gmm = next(line for line in ax.get_lines() if line.get_label().startswith("gmm"))
+    both = [r for r in runs if r.mode == "gmm"]
+    mean = np.mean([r.metrics["mean_return_100"] for r in both], axis=0)
+    assert np.allclose(gmm.get_ydata(), mean)
+    uniform = next(line for line in ax.get_lines() if line.get_label().startswith("uniform"))
+    assert gmm.get_color() != uniform.get_color()
+    assert ax.get_xlabel() == "environment steps" and "return" in ax.get_ylabel()
+    assert all(r.run_id in figure_text(fig) for r in runs)
+
+
+def test_landscape_at_requested_steps_labels_units_and_prunes(study, tmp_path, capsys):
+    gmm = study[("gmm", 0)]
+    out = tmp_path / "one"
+    code, _, err = report_here(capsys, str(gmm), "--out", str(out), "--steps", "4000,99999")
+    assert code == 0, err
+    run = load_run(gmm)
+    assert sorted(p.name for p in out.glob("*.png")) == ["landscape_%s_step4096.png" % run.run_id, "reward.png"]
+    md = (out / "report.md").read_text()
+    assert "(requested 4,000)" in md and "no distribution state at or after step 99,999" in md
+    index = figures.state_at(run, 4000)
+    assert run.states[index]["step"] == 4096 and any(not c["live"] for c in run.states[index]["components"])
+    fig = figures.landscape_figure(run, index)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "k [N/m]" and ax.get_ylabel() == "c [N s/m]"
+    notes = [t.get_text() for t in ax.texts]
+    assert any("pruned @ 4,096" in t for t in notes), notes
+    assert run.run_id in figure_text(fig) and "step 4,096" in figure_text(fig)
+
+
+def write_ppf_run(run_dir: Path) -> None:
+    """A pitch-plunge-flap run directory as the optimiser and learner would leave it (3 parameters)."""
+    names, lower, upper = ["x_cg_w", "k_alpha", "k_beta"], [-0.8, 50.0, 1.0], [0.4, 260.0, 30.0]
+    space = {"names": names, "lower": lower, "upper": upper, "units": ["semi-chords", "N m/rad", "N m/rad"]}
+    rng = np.random.default_rng(0)
+    cov = np.diag([0.05**2, 15.0**2, 2.0**2])
+    states = []
+    for k, step in enumerate([0, 2048, 4096, 6144]):
+        comps = []
+        for i, mean in enumerate([[-0.2, 150, 10], [0.1, 100, 20], [-0.5, 200, 5]]):
+            pruned = 4096 if i == 2 and step >= 4096 else None
+            moved = np.array(mean) + k * np.array([0.02, 3, 0.5])
+            comps.append({"id": i, "live": pruned is None, "mean": moved.tolist(), "cov": cov.tolist(),
+                          "scale_tril": np.sqrt(cov).tolist(), "pruned_at": pruned})
+        designs = [{"design": rng.uniform(lower, upper).tolist(), "return": float(rng.normal(-100, 30)),
+                    "component": int(rng.integers(3)), "epoch": k} for _ in range(20)]
+        event = {"step": 4096, "version": 2, "pruned": [2], "survivors": [0, 1], "eval_returns": {}}
+        events = [event] if step >= 4096 else []
+        states.append({"step": step, "version": k, "epoch": k, "phase": "finished" if step == 6144 else "codesign",
+                       "mode": "gmm", "space": space, "components": comps, "ranking": [], "prune_events": events,
+                       "recent_designs": designs, "n_updates": k})
+    run_dir.mkdir(parents=True)
+    (run_dir / "distribution.jsonl").write_text("".join(json.dumps(s) + "\n" for s in states))
+    (run_dir / "config.toml").write_text('case = "ppf"\nmode = "gmm"\nseed = 3\ntotal_steps = 6144\n')
+    (run_dir / "metrics.csv").write_text("step,mean_return_100\n2048,-200\n4096,-150\n6144,-120\n")
+    (run_dir / "summary.json").write_text(json.dumps({
+        "run": "ppf-synthetic", "case": "ppf", "mode": "gmm", "seed": 3, "total_steps": 6144,
+        "best_design": {"x_cg_w": -0.14, "k_alpha": 159.0, "k_beta": 11.5}, "best_eval_return": -90.0}))
+
+
+def test_ppf_report_draws_critical_speeds_root_locus_and_the_pairwise_grid(tmp_path, capsys):
+    pytest.importorskip("common.cases.ppf.analysis", reason="the ppf case is not in this version")
+    write_ppf_run(tmp_path / "ppf")
+    out = tmp_path / "out"
+    code, _, err = report_here(capsys, str(tmp_path / "ppf"), "--out", str(out))
+    assert code == 0, err
+    expected = {"reward.png": pixels(figures.REWARD_SIZE),
+                "landscape_ppf-synthetic_step4096.png": pixels(figures.landscape_size(3)),
+                "landscape_ppf-synthetic_step6144.png": pixels(figures.landscape_size(3)),
+                "critical_speeds_ppf-synthetic.png": pixels(figures.CRITICAL_SIZE),
+                "root_locus_ppf-synthetic.png": pixels(figures.LOCUS_SIZE)}
+    assert sorted(p.name for p in out.glob("*.png")) == sorted(expected)
+    for name, size in expected.items():
+        assert png_size(out / name) == size and (out / name).stat().st_size > 20_000, name
+    assert pixels(figures.landscape_size(3)) == (880, 760)
+    run = load_run(tmp_path / "ppf")
+    fig = figures.landscape_figure(run, len(run.states) - 1)
+    labels = {(ax.get_xlabel(), ax.get_ylabel()) for ax in fig.axes if ax.get_xlabel()}
+    assert labels == {("x_cg_w [semi-chords]", "k_alpha [N m/rad]"), ("x_cg_w [semi-chords]", "k_beta [N m/rad]"),
+                      ("k_alpha [N m/rad]", "k_beta [N m/rad]")}
+    md = (out / "report.md").read_text()
+    assert all(f"![{name}]({name})" in md for name in expected)
+
+
+def test_glider_figures_are_skipped_with_a_note(tmp_path, capsys):
+    run_dir = tmp_path / "glider"
+    run_dir.mkdir()
+    (run_dir / "metrics.csv").write_text("step,mean_return_100\n100,1.0\n200,2.0\n")
+    (run_dir / "summary.json").write_text(json.dumps({"run": "g", "case": "glider", "mode": "fixed", "seed": 0}))
+    out = tmp_path / "out"
+    code, _, err = report_here(capsys, str(run_dir), "--out", str(out))
+    assert code == 0, err
+    assert [p.name for p in out.glob("*.png")] == ["reward.png"]
+    assert "glider case is not implemented yet" in (out / "report.md").read_text()
+    assert "glider case is not implemented yet" in err
+    code, _, err = report_here(capsys, str(tmp_path / "nothing-here"))
+    assert code == 2 and "not a directory" in err
