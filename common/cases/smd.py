@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 import scipy.linalg
 
+from common.cases.slots import SlotBatch
 from common.design_space import DesignParameter, DesignSpace
 
 SMD_DESIGN_SPACE = DesignSpace(
@@ -174,7 +175,7 @@ def check_designs(designs: np.ndarray, design_space: DesignSpace = SMD_DESIGN_SP
 # ---------------------------------------------------------------------------
 
 
-class SpringMassDamperBatch:
+class SpringMassDamperBatch(SlotBatch):
     """n_slots independent spring-mass-damper episodes stepped together.
 
     Shared case interface (other cases implement the same members):
@@ -220,25 +221,6 @@ class SpringMassDamperBatch:
         self._rows = np.arange(n)
 
     # -- configuration -----------------------------------------------------
-
-    def _check_slots(self, slots: np.ndarray) -> np.ndarray:
-        slots = np.asarray(slots).reshape(-1)
-        if slots.size and not np.issubdtype(slots.dtype, np.integer):
-            raise ValueError(f"slots must be integers, got dtype {slots.dtype}")
-        slots = slots.astype(np.int64)
-        if np.any((slots < 0) | (slots >= self.n_slots)):
-            raise ValueError(f"slots must be in [0, {self.n_slots}), got {slots.tolist()}")
-        if len(np.unique(slots)) != len(slots):
-            raise ValueError(f"slots must be unique, got {slots.tolist()}")
-        return slots
-
-    def reseed(self, slots: np.ndarray, seeds: Sequence[int]) -> None:
-        """Replace the RNG of each slot with one seeded from SeedSequence([seed])."""
-        slots = self._check_slots(slots)
-        if len(seeds) != len(slots):
-            raise ValueError(f"expected {len(slots)} seeds, got {len(seeds)}")
-        for slot, seed in zip(slots, seeds):
-            self.rngs[slot] = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed)])))
 
     def set_designs(self, slots: np.ndarray, designs: np.ndarray) -> None:
         """Set physical designs [k, c] for slots and recompute their Ad, Bd.

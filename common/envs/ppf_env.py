@@ -9,17 +9,16 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from common.envs.single_slot import _SLOT, SingleSlotEnv
 from common.cases.ppf import PPF_DESIGN_SPACE, PitchPlungeFlapBatch, PPFParams, observation_bounds
 
-_SLOT = np.array([0])
 _OPTIONS = ("design", "airspeed")
 
 
-class PitchPlungeFlapEnv(gym.Env):
+class PitchPlungeFlapEnv(SingleSlotEnv):
     """Plunge tracking of a pitch-plunge-flap aerofoil through a torque-limited flap.
 
     Observation (float32, 9): [h (m, down), alpha (rad, nose up), beta (rad, flap down),
@@ -76,22 +75,4 @@ class PitchPlungeFlapEnv(gym.Env):
                 raise ValueError(f"airspeed must be finite, got {airspeed!r}")
         self.sim.set_airspeeds(_SLOT, airspeed)  # validates the range
         self._design = design
-        # Derive the episode's stream from np_random so reset(seed=s) is reproducible and
-        # unseeded resets continue the env's own stream.
-        self.sim.reseed(_SLOT, [int(self.np_random.integers(2**63))])
-        self.sim.set_designs(_SLOT, self._design[None, :])
-        obs = self.sim.reset(_SLOT)[0]
-        self._ended = False
-        return obs, self._info(obs)
-
-    def step(self, action):
-        if self._ended:
-            raise RuntimeError("episode has ended; call reset() before step()")
-        action = np.asarray(action, dtype=np.float64).reshape(1, 1)
-        _, rewards, terminated, truncated, final_obs = self.sim.step(action)
-        # The batch auto-resets finished slots; the Gymnasium API does not, so return the
-        # last observation and refuse to step until reset().
-        obs = final_obs[0]
-        terminated, truncated = bool(terminated[0]), bool(truncated[0])
-        self._ended = terminated or truncated
-        return obs, float(rewards[0]), terminated, truncated, self._info(obs)
+        return self._start_episode(self._design)

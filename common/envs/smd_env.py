@@ -9,16 +9,14 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from common.cases.smd import SMD_DESIGN_SPACE, SMDParams, SpringMassDamperBatch, observation_bound
+from common.envs.single_slot import SingleSlotEnv
 
-_SLOT = np.array([0])
 
-
-class SpringMassDamperEnv(gym.Env):
+class SpringMassDamperEnv(SingleSlotEnv):
     """m x'' + c x' + k x = F_max a tracking a random step reference x_ref.
 
     Observation (float32): [x (m), x' (m/s), x_ref - x (m), x_ref (m)].
@@ -58,22 +56,4 @@ class SpringMassDamperEnv(gym.Env):
         if design is None:
             design = self.design_space.sample_uniform(self.np_random)
         self._design = self.design_space.validate(design)
-        # Derive the episode's stream from np_random so reset(seed=s) is reproducible
-        # and unseeded resets continue the env's own stream.
-        self.sim.reseed(_SLOT, [int(self.np_random.integers(2**63))])
-        self.sim.set_designs(_SLOT, self._design[None, :])
-        obs = self.sim.reset(_SLOT)[0]
-        self._ended = False
-        return obs, self._info(obs)
-
-    def step(self, action):
-        if self._ended:
-            raise RuntimeError("episode has ended; call reset() before step()")
-        action = np.asarray(action, dtype=np.float64).reshape(1, 1)
-        _, rewards, terminated, truncated, final_obs = self.sim.step(action)
-        # The batch auto-resets finished slots; the Gymnasium API does not, so
-        # return the last observation and refuse to step until reset().
-        obs = final_obs[0]
-        terminated, truncated = bool(terminated[0]), bool(truncated[0])
-        self._ended = terminated or truncated
-        return obs, float(rewards[0]), terminated, truncated, self._info(obs)
+        return self._start_episode(self._design)

@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from common.cases.ppf.model import N_STATE, PPF_DESIGN_SPACE, PPFParams, check_designs, zoh_matrices
+from common.cases.slots import SlotBatch
 from common.design_space import DesignSpace
 
 OBS_NAMES = ("h", "alpha", "beta", "h_dot", "alpha_dot", "beta_dot", "h_ref", "airspeed", "h_err")
@@ -36,7 +37,7 @@ def observation_bounds(params: PPFParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-class PitchPlungeFlapBatch:
+class PitchPlungeFlapBatch(SlotBatch):
     """n_slots independent pitch-plunge-flap episodes stepped together.
 
     Shared case interface (see common.cases.BatchedSim):
@@ -106,25 +107,6 @@ class PitchPlungeFlapBatch:
         self._obs_high = high.astype(np.float32)[:, None]
 
     # -- configuration -----------------------------------------------------
-
-    def _check_slots(self, slots) -> np.ndarray:
-        slots = np.asarray(slots).reshape(-1)
-        if slots.size and not np.issubdtype(slots.dtype, np.integer):
-            raise ValueError(f"slots must be integers, got dtype {slots.dtype}")
-        slots = slots.astype(np.int64)
-        if np.any((slots < 0) | (slots >= self.n_slots)):
-            raise ValueError(f"slots must be in [0, {self.n_slots}), got {slots.tolist()}")
-        if len(np.unique(slots)) != len(slots):
-            raise ValueError(f"slots must be unique, got {slots.tolist()}")
-        return slots
-
-    def reseed(self, slots, seeds: Sequence[int]) -> None:
-        """Replace the RNG of each slot with one seeded from SeedSequence([seed])."""
-        slots = self._check_slots(slots)
-        if len(seeds) != len(slots):
-            raise ValueError(f"expected {len(slots)} seeds, got {len(seeds)}")
-        for slot, seed in zip(slots, seeds):
-            self.rngs[slot] = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed)])))
 
     def set_designs(self, slots, designs) -> None:
         """Set physical designs [x_cg_w, k_alpha, k_beta] for slots.

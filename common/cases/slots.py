@@ -1,0 +1,33 @@
+"""What every batched simulator shares: slot-index checks and one random stream per slot."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+class SlotBatch:
+    """Base of the batched simulators; subclasses set `n_slots` and `rngs` (one Generator per slot)."""
+
+    n_slots: int
+    rngs: list[np.random.Generator]
+
+    def _check_slots(self, slots) -> np.ndarray:
+        slots = np.asarray(slots).reshape(-1)
+        if slots.size and not np.issubdtype(slots.dtype, np.integer):
+            raise ValueError(f"slots must be integers, got dtype {slots.dtype}")
+        slots = slots.astype(np.int64)
+        if np.any((slots < 0) | (slots >= self.n_slots)):
+            raise ValueError(f"slots must be in [0, {self.n_slots}), got {slots.tolist()}")
+        if len(np.unique(slots)) != len(slots):
+            raise ValueError(f"slots must be unique, got {slots.tolist()}")
+        return slots
+
+    def reseed(self, slots, seeds: Sequence[int]) -> None:
+        """Replace the RNG of each slot with one seeded from SeedSequence([seed])."""
+        slots = self._check_slots(slots)
+        if len(seeds) != len(slots):
+            raise ValueError(f"expected {len(slots)} seeds, got {len(seeds)}")
+        for slot, seed in zip(slots, seeds):
+            self.rngs[slot] = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed)])))
