@@ -158,6 +158,8 @@ class LearnerService:
                 self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
                                                        "values": {k: float(v) for k, v in stats.items()}},
                              droppable=True)
+            # The final policy, for reports and evaluation (a resume from it goes straight to the end).
+            self.core.checkpoint(self.checkpoint_path)
             self.weights_payload = messages.encode("weights", self.core.weights_message())
             self.bus.put_bytes(keys.weights, self.weights_payload)
             report = self.request("finish", keys.rpc_finish, "final_report")
