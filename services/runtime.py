@@ -31,6 +31,8 @@ def service_arguments(description: str) -> argparse.ArgumentParser:
                    help="Zenoh JSON5 config to start from (TLS, credentials); endpoints and mode are set on top")
     p.add_argument("--config", metavar="FILE", help="run configuration (TOML), e.g. a run directory's config.toml")
     p.add_argument("--case", default="smd", help="case preset when no --config is given")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="client mode: how long to keep trying to reach the router before giving up")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -43,8 +45,20 @@ def load_config(args: argparse.Namespace) -> RunConfig:
 
 
 def open_bus(args: argparse.Namespace) -> Bus:
-    """The service's session, from the common options."""
-    return Bus(args.run, args.connect, args.listen, args.zenoh_mode, config_file=args.zenoh_config)
+    """The service's session, from the common options. A client that cannot reach its router
+    keeps trying for --connect-timeout seconds, then exits with an error saying so."""
+    import zenoh
+
+    deadline = time.monotonic() + args.connect_timeout
+    while True:
+        try:
+            return Bus(args.run, args.connect, args.listen, args.zenoh_mode, config_file=args.zenoh_config)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                where = ", ".join(args.connect) or "(no --connect endpoint)"
+                sys.exit(f"error: cannot reach Zenoh at {where} after {args.connect_timeout:.0f} s "
+                         f"(is the router running, and the address and port right?): {str(exc).split(' at ')[0]}")
+            time.sleep(1.0)
 
 
 def setup_logging(name: str, level: str) -> None:

@@ -226,3 +226,41 @@ def test_resume_refuses_what_it_cannot_continue(short_run, tmp_path):
     assert result.returncode == 2 and "already finished" in result.stderr
     result = coaegis("run", "--resume", str(tmp_path / "nothing"))
     assert result.returncode == 2 and "not a run directory" in result.stderr
+
+
+def test_a_worker_joining_mid_run_gets_slots_at_the_next_round(tmp_path):
+    run_dir = tmp_path / "joined"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "smd", "--workers", "1", "--run-dir",
+                             str(run_dir), "--no-progress", "--set", "n_env=8", "--total-steps", "40960"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90
+    while metric_rows(run_dir) < 2:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    run_id = json.loads((run_dir / "run.json").read_text())["run"]
+    hub = (run_dir / "hub.txt").read_text().strip()
+    extra = subprocess.Popen([sys.executable, "-m", "services.rollout_worker", "--run", run_id, "--config",
+                              str(run_dir / "config.toml"), "--connect", hub, "--worker-id", "late-joiner"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    assert extra.wait(timeout=30) == 0  # it stopped with the run
+    rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
+    assigned = [float(r["assigned_workers"]) for r in rows]
+    assert assigned[0] == 1.0 and assigned[-1] == 2.0, assigned  # the joiner took slots at a round boundary
+    assert int(rows[-1]["step"]) == 40960
+
+
+def test_unreachable_router_is_a_clear_error_after_a_bounded_wait():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens here once the socket closes
+    started = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "services.rollout_worker", "--run", "x", "--zenoh-mode", "client",
+                             "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", "2"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1
+    assert f"cannot reach Zenoh at tcp/127.0.0.1:{port} after 2 s" in result.stderr
+    assert time.monotonic() - started < 30

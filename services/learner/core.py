@@ -166,6 +166,7 @@ class LearnerCore:
             rewards=cat("rewards", 1), terminations=cat("terminations", 1), truncations=cat("truncations", 1),
             values=cat("values", 1), bootstrap_values=cat("bootstrap_values", 1), last_values=cat("last_values", 0))
         stats = self.ppo.update(batch)
+        stats["assigned_workers"] = float(len(self.plan["assignment"]))
         pieces = sorted(self.pieces, key=lambda p: int(p["slots"][0]))
         round_returns = []
         for p in pieces:
