@@ -79,7 +79,8 @@ class Progress:
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True)
+            self.bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True,
+                            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}] {postfix}")
 
     def on_metrics(self, payload: bytes) -> None:
         try:
