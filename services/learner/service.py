@@ -63,6 +63,8 @@ class LearnerService:
             if event.kind == "worker":
                 worker = self.bus.keys.worker_from_key(event.key)
                 if event.alive:
+                    if worker not in self.workers and self.core.version > 0:
+                        log.info("rollout worker %s joined (%d live)", worker, len(self.workers) + 1)
                     self.workers.add(worker)
                 else:
                     self.workers.discard(worker)
