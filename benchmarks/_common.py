@@ -69,8 +69,13 @@ def markdown_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def machine_note() -> str:
+def load_average() -> str:
+    return ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+
+
+def machine_note(load_at_start: str) -> str:
+    """CPU count and load averages (1, 5, 15 min): other work on the machine inflates every time."""
     import platform
 
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    return f"{os.cpu_count()} CPUs, Python {platform.python_version()}, load average at the end {load}"
+    return (f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the start "
+            f"{load_at_start}, at the end {load_average()}")

@@ -24,9 +24,12 @@ Timing columns:
 Returns:
   training return  mean undiscounted return of the last 100 training episodes (coaegis: the last
                    mean_return_100 of metrics.csv; SB3: Monitor episodes in model.ep_info_buffer)
-  eval return      deterministic (mean action) return on the same 32 seeded episodes of the fixed
+  eval, 32 ep      deterministic (mean action) return on the same 32 seeded episodes of the fixed
                    design, scored by the same loop on common.cases.smd.SpringMassDamperBatch for both
-                   (SB3 observations normalised with the frozen VecNormalize statistics)
+                   (SB3 observations normalised with the frozen VecNormalize statistics; coaegis's
+                   policy rebuilt from checkpoints/learner.pt, only if that holds the final step)
+  eval, 8 ep       the 8 episodes of coaegis's own final evaluation (the design optimiser's seeds):
+                   coaegis's summary.json best_eval_return, and SB3 scored here on the same seeds
 
 Usage:  python benchmarks/ppo_vs_sb3.py [--total-steps N] [--repeats R] [--no-subproc] [--keep DIR]
 """
@@ -46,7 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import machine_note, markdown_table, median, run_study  # noqa: E402
+from _common import load_average, machine_note, markdown_table, median, run_study  # noqa: E402
 
 DESIGN = {"k": 0.5, "c": 0.5}
 DESIGN_ARG = "k=0.5,c=0.5"
@@ -56,15 +59,24 @@ N_ENVS = 16
 
 
 # --- common deterministic evaluation --------------------------------------------------------------
-def evaluate(act) -> tuple[float, float]:
-    """Mean and std of the return of one deterministic episode per seed in EVAL_SEEDS, design DESIGN.
+def builtin_eval_seeds(seed: int, n_eval: int = 8) -> list[int]:
+    """The episode seeds of coaegis's final evaluation in mode fixed (its only evaluation, eval_count 0),
+    as the design optimiser draws them, so SB3 can be scored on exactly those episodes too."""
+    from common.cases import slot_seed
+    from services.design_optimiser.core import EVAL_STREAM
 
-    `act(raw_obs (32, 4) float32) -> actions (32, 1)`; actions are clipped to [-1, 1] as in training.
+    return [slot_seed(seed, j, EVAL_STREAM, 0) for j in range(n_eval)]
+
+
+def evaluate(act, seeds: list[int]) -> tuple[float, float]:
+    """Mean and std of the return of one deterministic episode per seed, design DESIGN.
+
+    `act(raw_obs (n, 4) float32) -> actions (n, 1)`; actions are clipped to [-1, 1] as in training.
     """
     from common.cases.smd import SpringMassDamperBatch
 
-    n = len(EVAL_SEEDS)
-    sim = SpringMassDamperBatch(n, seeds=EVAL_SEEDS)
+    n = len(seeds)
+    sim = SpringMassDamperBatch(n, seeds=seeds)
     idx = np.arange(n)
     sim.set_designs(idx, np.tile([DESIGN["k"], DESIGN["c"]], (n, 1)))
     obs = sim.reset(idx)
@@ -80,21 +92,35 @@ def evaluate(act) -> tuple[float, float]:
     return float(returns.mean()), float(returns.std())
 
 
-def evaluate_coaegis(run_dir: Path) -> tuple[float, float]:
+def evaluate_coaegis(run_dir: Path, total_steps: int, seed: int) -> dict:
+    """Both evaluations of the final learner checkpoint, or NaN (with a note) when there is none."""
     import torch
 
     from common.cases.smd import SMD_DESIGN_SPACE
     from common.config import config_from_dict
     from common.ppo import PPOLearner, policy_from_state
 
-    state = torch.load(run_dir / "checkpoints" / "learner.pt", weights_only=False)
+    path = run_dir / "checkpoints" / "learner.pt"
+    if not path.exists():
+        return {"eval_mean": float("nan"), "eval_std": float("nan"), "eval8_mean": float("nan"),
+                "note": "no checkpoints/learner.pt written"}
+    state = torch.load(path, weights_only=False)
+    if int(state["step"]) != total_steps:
+        return {"eval_mean": float("nan"), "eval_std": float("nan"), "eval8_mean": float("nan"),
+                "note": f"checkpoints/learner.pt is from step {state['step']:,}, not the final {total_steps:,}"}
     ppo_cfg = config_from_dict(state["config"]).ppo
     learner = PPOLearner(obs_dim=4, design_dim=2, act_dim=1, num_slots=N_ENVS, config=ppo_cfg, total_updates=1)
     learner.load_state_dict(state["ppo"])
     policy = policy_from_state(learner.policy_state(), 4, 2, 1, ppo_cfg)
-    designs_norm = SMD_DESIGN_SPACE.normalise(np.tile([DESIGN["k"], DESIGN["c"]], (len(EVAL_SEEDS), 1)))
-    designs_norm = designs_norm.astype(np.float32)
-    return evaluate(lambda obs: policy.act(obs, designs_norm, None)[0])
+    design = np.array([[DESIGN["k"], DESIGN["c"]]])
+
+    def act(obs):
+        designs_norm = SMD_DESIGN_SPACE.normalise(np.repeat(design, len(obs), axis=0)).astype(np.float32)
+        return policy.act(obs, designs_norm, None)[0]
+
+    eval_mean, eval_std = evaluate(act, EVAL_SEEDS)
+    eval8_mean, _ = evaluate(act, builtin_eval_seeds(seed))
+    return {"eval_mean": eval_mean, "eval_std": eval_std, "eval8_mean": eval8_mean, "note": ""}
 
 
 # --- coaegis --------------------------------------------------------------------------------------
@@ -103,10 +129,9 @@ def run_coaegis(base: Path, tag: str, total_steps: int, seed: int, workers: int)
     run = run_study(run_dir, workers, seed, ["--mode", "fixed", "--design", DESIGN_ARG,
                                              "--total-steps", str(total_steps)])
     s = run.summary
-    eval_mean, eval_std = evaluate_coaegis(run_dir)
     return {"train_s": float(s["wall_time_s"]), "end_to_end_s": run.end_to_end_s, "steps": int(s["total_steps"]),
-            "train_return": float(run.metrics[-1]["mean_return_100"]), "eval_mean": eval_mean,
-            "eval_std": eval_std, "builtin_eval": float(s["best_eval_return"])}
+            "train_return": float(run.metrics[-1]["mean_return_100"]), "builtin_eval": float(s["best_eval_return"]),
+            **evaluate_coaegis(run_dir, int(s["total_steps"]), seed)}
 
 
 # --- stable-baselines3 (runs in a child process) ----------------------------------------------------
@@ -276,11 +301,16 @@ def sb3_child(vec: str, total_steps: int, seed: int, out: Path) -> None:
     train_s = time.perf_counter() - t0
     train_return = float(np.mean([ep["r"] for ep in model.ep_info_buffer]))
     venv.training, venv.norm_reward = False, False
-    eval_mean, eval_std = evaluate(lambda obs: model.predict(venv.normalize_obs(obs), deterministic=True)[0])
+    def act(obs):
+        return model.predict(venv.normalize_obs(obs), deterministic=True)[0]
+
+    eval_mean, eval_std = evaluate(act, EVAL_SEEDS)
+    eval8_mean, _ = evaluate(act, builtin_eval_seeds(seed))
     venv.close()
     out.write_text(json.dumps({"train_s": train_s, "setup_s": setup_s, "steps": int(model.num_timesteps),
                                "train_return": train_return, "eval_mean": eval_mean, "eval_std": eval_std,
-                               "episodes_in_buffer": len(model.ep_info_buffer)}))
+                               "eval8_mean": eval8_mean, "episodes_in_buffer": len(model.ep_info_buffer),
+                               "note": ""}))
 
 
 def run_sb3(base: Path, tag: str, vec: str, total_steps: int, seed: int) -> dict:
@@ -302,12 +332,22 @@ def run_sb3(base: Path, tag: str, vec: str, total_steps: int, seed: int) -> dict
 
 
 # --- the table ------------------------------------------------------------------------------------
+def _median(values) -> float:
+    values = [float(v) for v in values]
+    return float("nan") if any(np.isnan(values)) else median(values)
+
+
 def summarise(runs: list[dict]) -> dict:
-    keys = ("train_s", "end_to_end_s", "steps", "train_return", "eval_mean", "eval_std")
-    out = {k: median([r[k] for r in runs]) for k in keys}
-    out["builtin_eval"] = None if runs[0]["builtin_eval"] is None else median([r["builtin_eval"] for r in runs])
+    keys = ("train_s", "end_to_end_s", "steps", "train_return", "eval_mean", "eval_std", "eval8_mean")
+    out = {k: _median([r[k] for r in runs]) for k in keys}
+    out["builtin_eval"] = None if runs[0]["builtin_eval"] is None else _median([r["builtin_eval"] for r in runs])
     out["train_all"] = [r["train_s"] for r in runs]
+    out["notes"] = sorted({r["note"] for r in runs if r["note"]})
     return out
+
+
+def _ret(x: float) -> str:
+    return "n/a" if np.isnan(x) else f"{x:,.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -322,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--_child", choices=["dummy", "split"], help=argparse.SUPPRESS)
     p.add_argument("--_out", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    load0 = load_average()
     if args.total_steps % N_ENVS:
         p.error(f"--total-steps must be a multiple of {N_ENVS}")
     if args._child:
@@ -351,18 +392,26 @@ def main(argv: list[str] | None = None) -> int:
     med = {key: summarise(rs) for key, rs in runs.items()}
     header = ["implementation", "training wall (s)", "end-to-end (s)", "steps", "steps/s (training)",
               "training return, last 100 ep", "deterministic eval, 32 ep (mean ± std)",
-              "coaegis built-in eval (8 ep)"]
-    rows = []
+              "deterministic eval, coaegis's 8 final-eval ep"]
+    rows, notes = [], []
     for key, label in impls:
         m = med[key]
         runs_txt = "" if args.repeats == 1 else " [" + ", ".join(f"{t:.1f}" for t in m["train_all"]) + "]"
+        eval32 = "n/a¹" if np.isnan(m["eval_mean"]) else f"{m['eval_mean']:,.1f} ± {m['eval_std']:,.1f}"
+        if m["builtin_eval"] is None:
+            eval8 = _ret(m["eval8_mean"])
+        else:  # coaegis's own best_eval_return, and this script's re-scoring of its final checkpoint
+            eval8 = f"{m['builtin_eval']:,.1f} (best_eval_return)"
+            if not np.isnan(m["eval8_mean"]):
+                eval8 += f"; re-scored here {m['eval8_mean']:,.1f}"
+        notes += [f"{label}: {n}" for n in m["notes"]]
         rows.append([label, f"{m['train_s']:.1f}{runs_txt}", f"{m['end_to_end_s']:.1f}", f"{int(m['steps']):,}",
-                     f"{m['steps'] / m['train_s']:,.0f}", f"{m['train_return']:,.1f}",
-                     f"{m['eval_mean']:,.1f} ± {m['eval_std']:,.1f}",
-                     "n/a" if m["builtin_eval"] is None else f"{m['builtin_eval']:,.1f}"])
+                     f"{m['steps'] / m['train_s']:,.0f}", _ret(m["train_return"]), eval32, eval8])
     print(f"### PPO: coaegis vs stable-baselines3, spring-mass-damper, fixed design {DESIGN_ARG}, "
           f"{args.total_steps:,} steps, seed {args.seed}\n")
     print(markdown_table(header, rows))
+    if notes:
+        print("\n¹ not evaluated: " + "; ".join(notes) + " (coaegis's final policy is only in its checkpoint).")
 
     ratio_rows = []
     c = med["coaegis"]
@@ -378,8 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_table(["wall-time ratio", "training wall", "target", "end-to-end", "target"], ratio_rows))
     print(f"\nTraining wall: coaegis summary.json wall_time_s, SB3 model.learn(). End-to-end: process start "
           f"to exit. SB3 runs whole rollouts, so it takes ceil(steps / 4096) x 4096 steps; coaegis "
-          f"shortens its last round to land on the step count. "
-          f"{'Medians of ' + str(args.repeats) + ' runs each. ' if args.repeats > 1 else ''}{machine_note()}.")
+          f"shortens its last round to land on the step count. Deterministic evals use the policy mean, "
+          f"actions clipped to [-1, 1], {len(EVAL_SEEDS)} fixed episode seeds (or the optimiser's 8). "
+          f"{'Medians of ' + str(args.repeats) + ' runs each. ' if args.repeats > 1 else ''}{machine_note(load0)}.")
     return 0
 
 

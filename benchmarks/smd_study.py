@@ -13,11 +13,11 @@ temporary directory once per seed, sequentially, and prints a markdown table:
     policy inference     sum over rounds of worker_policy_s / workers in that round
                          (worker_* columns are summed over workers; the workers step in parallel,
                          so the per-worker mean is what lies on the learner's critical path)
-    remainder            rollout + bus - simulation - inference: messaging, encoding, allocation and
-                         optimiser evaluation, the workers' own loop bookkeeping and bootstrap value
+    remainder            rollout + bus - simulation - inference: messaging, encoding, allocation RPC and
+                         optimiser evaluations, learner checkpoints (written at outer-iteration starts,
+                         inside this window), the workers' own loop bookkeeping and bootstrap value
                          passes, and any imbalance between workers
-  learner other          study wall - PPO update - rollout + bus: metrics/checkpoint writing and the
-                         final report
+  learner other          study wall - PPO update - rollout + bus: metrics writing and the final report
   start-up + shutdown    end-to-end - study wall: interpreter and torch imports of every process,
                          Zenoh discovery, waiting for workers, stopping the processes
 
@@ -33,7 +33,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import StudyRun, machine_note, markdown_table, median, run_study  # noqa: E402
+from _common import StudyRun, load_average, machine_note, markdown_table, median, run_study  # noqa: E402
 
 TARGET_S = 60.0
 FULL_STEPS = 300_000
@@ -73,8 +73,8 @@ ROWS = [  # (key, label, show share of study wall time)
     ("bus", "rollout + bus, final bus_wait_s (s)", True),
     ("sim", "&nbsp;&nbsp;of which worker simulation, per worker (s)", True),
     ("policy", "&nbsp;&nbsp;of which policy inference, per worker (s)", True),
-    ("remainder", "&nbsp;&nbsp;remainder: bus/messaging/allocation/evaluation (s)", True),
-    ("learner_other", "learner other: metrics, checkpoints, final report (s)", True),
+    ("remainder", "&nbsp;&nbsp;remainder: bus/messaging/allocation/evaluation/checkpoints (s)", True),
+    ("learner_other", "learner other: metrics, final report (s)", True),
     ("startup", "process start-up + shutdown, end-to-end - study (s)", False),
     ("final_return_100", "final mean return, last 100 episodes", False),
     ("best_eval_return", "best_eval_return (optimiser's final evaluation)", False),
@@ -107,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--total-steps", type=int, help=f"override the preset's {FULL_STEPS:,} steps (smoke runs; "
                                                    "the target then does not apply)")
     args = p.parse_args(argv)
+    load0 = load_average()
 
     extra = ["--total-steps", str(args.total_steps)] if args.total_steps else []
     full_size = args.total_steps in (None, FULL_STEPS)
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_table(header, table))
     print(f"\nPercentages are shares of the study wall time. worker_sim_s / worker_policy_s are summed over "
           f"workers in metrics.csv and divided here by the round's worker count (workers run in parallel). "
-          f"Verdicts use the {'median' if many else 'single run'}; {machine_note()}.")
+          f"Verdicts use the {'median' if many else 'single run'}; {machine_note(load0)}.")
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -64,6 +65,14 @@ def open_bus(args: argparse.Namespace) -> Bus:
 def setup_logging(name: str, level: str) -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
                         format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr)
+
+    def crash(kind, value, tb) -> None:
+        # Zenoh's threads would keep a crashed service alive (and its peers waiting): log, then go.
+        log.critical("%s crashed", name, exc_info=(kind, value, tb))
+        logging.shutdown()
+        os._exit(1)
+
+    sys.excepthook = crash
 
 
 class StopFlag:

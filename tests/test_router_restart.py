@@ -8,7 +8,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from common.config import build_config, to_toml
+
+ROUTER_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router.json5"
 
 
 def free_port() -> int:
@@ -22,30 +26,47 @@ def metric_rows(run_dir: Path) -> int:
     return max(len(path.read_text().splitlines()) - 1, 0) if path.exists() else 0
 
 
-def start_router(endpoint: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+def start_router(listen: str, log: Path, certs: Path | None) -> subprocess.Popen:
+    secure = ["--config", str(ROUTER_CONFIG), "--certs", str(certs)] if certs else []
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "router", *secure, "--listen", listen],
                             stdout=open(log, "ab"), stderr=subprocess.STDOUT)
 
 
-def test_run_survives_a_router_restart(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+@pytest.mark.parametrize("profile", ["plain", "secure"])
+def test_run_survives_a_router_restart(tmp_path, profile):
+    """Plain TCP, and the secure profile (TLS, a user and certificate per role, access control)."""
+    port = free_port()
+    certs = None
+    if profile == "secure":
+        from services.router import certs as certs_mod
+
+        certs = tmp_path / "certs"
+        certs_mod.main([str(certs)])
+    listen = f"tls/127.0.0.1:{port}" if certs else f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/localhost:{port}" if certs else listen
+
+    def role(name: str) -> list[str]:
+        return ["--zenoh-config", str(certs / f"{name}.json5")] if certs else []
+
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     config = build_config("smd", overrides={"n_env": 8, "total_steps": 32768})
     (run_dir / "config.toml").write_text(to_toml(config))
-    router = start_router(endpoint, tmp_path / "router.log")
+    router = start_router(listen, tmp_path / "router.log", certs)
     common = ["--run", "rr", "--config", str(run_dir / "config.toml"), "--connect", endpoint,
               "--zenoh-mode", "client", "--connect-timeout", "60"]
     py = [sys.executable, "-m"]
     procs = {
-        "optimiser": subprocess.Popen(py + ["services.design_optimiser", *common, "--run-dir", str(run_dir)],
+        "optimiser": subprocess.Popen(py + ["services.design_optimiser", *common, *role("optimiser"),
+                                            "--run-dir", str(run_dir)],
                                       stdout=open(tmp_path / "optimiser.log", "ab"), stderr=subprocess.STDOUT),
-        "learner": subprocess.Popen(py + ["services.learner", *common, "--run-dir", str(run_dir),
+        "learner": subprocess.Popen(py + ["services.learner", *common, *role("learner"), "--run-dir", str(run_dir),
                                           "--min-workers", "2"],
                                     stdout=open(tmp_path / "learner.log", "ab"), stderr=subprocess.STDOUT),
     }
     for i in range(2):
-        procs[f"worker{i}"] = subprocess.Popen(py + ["services.rollout_worker", *common, "--worker-id", f"w{i}"],
+        procs[f"worker{i}"] = subprocess.Popen(py + ["services.rollout_worker", *common, *role("worker"),
+                                                     "--worker-id", f"w{i}"],
                                                stdout=open(tmp_path / f"worker{i}.log", "ab"),
                                                stderr=subprocess.STDOUT)
     try:
@@ -57,7 +78,7 @@ def test_run_survives_a_router_restart(tmp_path):
         router.send_signal(signal.SIGKILL)
         router.wait()
         time.sleep(2.0)
-        router = start_router(endpoint, tmp_path / "router.log")
+        router = start_router(listen, tmp_path / "router.log", certs)
         assert procs["learner"].wait(timeout=240) == 0, (tmp_path / "learner.log").read_text()[-3000:]
         print((tmp_path / "learner.log").read_text()[-2000:])  # what the learner saw, for the record
         summary = json.loads((run_dir / "summary.json").read_text())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 from tensorboardX import SummaryWriter
@@ -34,7 +35,8 @@ class RunRecorder:
         self._writer.writerow(row)
         self._file.flush()
         for name, value in values.items():
-            self.tb.add_scalar(f"learner/{name}", value, step)
+            if math.isfinite(value):  # e.g. no episode ended this round: nothing to plot
+                self.tb.add_scalar(f"learner/{name}", value, step)
 
     def close(self) -> None:
         self._file.close()
