@@ -31,3 +31,14 @@ class SlotBatch:
             raise ValueError(f"expected {len(slots)} seeds, got {len(seeds)}")
         for slot, seed in zip(slots, seeds):
             self.rngs[slot] = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed)])))
+
+    def _slots_and_designs(self, slots, designs, check) -> tuple[np.ndarray, np.ndarray]:
+        """Validated (slots, designs (len(slots), dim)); `check` is the case's design validator."""
+        slots = self._check_slots(slots)
+        designs = np.asarray(designs, dtype=np.float64)
+        if designs.ndim == 1 and len(slots) == 1:
+            designs = designs[None, :]
+        designs = check(designs, self.design_space)
+        if len(designs) != len(slots):
+            raise ValueError(f"got {len(designs)} designs for {len(slots)} slots")
+        return slots, designs

@@ -227,13 +227,7 @@ class SpringMassDamperBatch(SlotBatch):
 
         Takes effect from the next step; the running episode is not reset.
         """
-        slots = self._check_slots(slots)
-        designs = np.asarray(designs, dtype=np.float64)
-        if designs.ndim == 1 and len(slots) == 1:
-            designs = designs[None, :]
-        designs = check_designs(designs, self.design_space)
-        if len(designs) != len(slots):
-            raise ValueError(f"got {len(designs)} designs for {len(slots)} slots")
+        slots, designs = self._slots_and_designs(slots, designs, check_designs)
         Ad, Bd = zoh_matrices(designs, self.params)
         self.designs[slots] = designs
         self.Ad[slots] = Ad

@@ -113,13 +113,7 @@ class PitchPlungeFlapBatch(SlotBatch):
 
         Takes effect from the next step (at the running episode's airspeed); the episode is not reset.
         """
-        slots = self._check_slots(slots)
-        designs = np.asarray(designs, dtype=np.float64)
-        if designs.ndim == 1 and len(slots) == 1:
-            designs = designs[None, :]
-        designs = check_designs(designs, self.design_space)
-        if len(designs) != len(slots):
-            raise ValueError(f"got {len(designs)} designs for {len(slots)} slots")
+        slots, designs = self._slots_and_designs(slots, designs, check_designs)
         self.designs[slots] = designs
         # Rebuilt lazily (next step), so set_designs followed by reset computes them once.
         self._stale[slots] = self._ready[slots]
