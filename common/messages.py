@@ -354,13 +354,16 @@ def _to_wire(value: Any) -> Any:
     return value
 
 
-def encode(kind: str, fields: dict) -> bytes:
-    """Serialise a message; it is decoded once locally so we never send what we would reject."""
+def encode(kind: str, fields: dict, check: bool = True) -> bytes:
+    """Serialise a message; it is decoded once locally so we never send what we would reject.
+    `check=False` skips that decode (the receiver still checks everything), for senders whose
+    messages are made by code already checked, such as the synthetic workers of a load test."""
     if kind not in DECODERS:
         raise ValueError(f"unknown message kind {kind!r}")
     wire = {"schema": kind, "v": SCHEMA_VERSION, **_to_wire(fields)}
     payload = msgpack.packb(wire, use_bin_type=True)
-    decode(kind, payload)  # the receivers' full check: size, schema header (fields may not override it), fields
+    if check:
+        decode(kind, payload)  # the receivers' full check: size, schema header (fields may not override it), fields
     return payload
 
 

@@ -19,6 +19,7 @@ SERVICES = {
     "analyse": ("services.analysis_cli", "critical-speed analysis of a design (pitch-plunge-flap)"),
     "router": ("services.router.cli", "run a Zenoh router for a multi-machine cluster"),
     "certs": ("services.router.certs", "generate a development CA, per-role certificates and passwords"),
+    "loadgen": ("services.loadgen.service", "many synthetic rollout workers (no simulator) for scale tests"),
 }
 
 

@@ -167,6 +167,7 @@ class LearnerCore:
             values=cat("values", 1), bootstrap_values=cat("bootstrap_values", 1), last_values=cat("last_values", 0))
         stats = self.ppo.update(batch)
         stats["assigned_workers"] = float(len(self.plan["assignment"]))
+        stats["fragments"] = float(len(self.pieces))
         pieces = sorted(self.pieces, key=lambda p: int(p["slots"][0]))
         round_returns = []
         for p in pieces:

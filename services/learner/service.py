@@ -50,6 +50,7 @@ class LearnerService:
         self.min_workers, self.startup_timeout = min_workers, startup_timeout
         self.workers: set[str] = set()
         self.optimiser_alive = False
+        self.ingest_s = 0.0  # this round's time decoding and checking fragments
         self.stop = StopFlag()
         keys = bus.keys
         bus.subscribe(keys.fragments, "fragment")
@@ -76,13 +77,15 @@ class LearnerService:
                 self.optimiser_alive = event.alive
             return
         if event.kind == "fragment":
+            t0 = time.perf_counter()
             frag = self.bus.decode(event)
-            if frag is None:
-                return
             try:
-                self.core.add_fragment(frag)
+                if frag is not None:
+                    self.core.add_fragment(frag)
             except FragmentRejected as exc:
                 self.bus.count_reject("fragment", exc.reason, str(exc))
+            finally:
+                self.ingest_s += time.perf_counter() - t0
 
     def revise_round(self) -> None:
         """Give the unfinished slots of lost workers to the live ones (a revised round message)."""
@@ -140,6 +143,7 @@ class LearnerService:
                 self.weights_payload = messages.encode("weights", self.core.weights_message())
                 self.bus.put_bytes(keys.weights, self.weights_payload)
                 allocation = self.request("allocation", keys.rpc_allocation, "allocation")
+                t_alloc = time.monotonic()
                 # Checkpoint only where the optimiser has one too: the start of an outer iteration.
                 at_epoch_start = allocation["valid_from_version"] == self.core.version
                 if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
@@ -149,11 +153,17 @@ class LearnerService:
                     self.wait_for_worker()
                 self.round_payload = messages.encode("round", self.core.plan_round(sorted(self.workers), allocation))
                 self.bus.put_bytes(keys.round, self.round_payload)
+                t_round, self.ingest_s = time.monotonic(), 0.0
                 self.wait_for_round()
                 t1 = time.monotonic()
                 wait_s += t1 - t0
                 stats = self.core.update()
                 stats["update_s"] = time.monotonic() - t1
+                # This round's bus time, split: the optimiser's answer (its update, evaluation and
+                # pruning included) and gathering every slot's fragment after the round went out.
+                stats["alloc_s"] = t_alloc - t0
+                stats["collect_s"] = t1 - t_round
+                stats["ingest_s"] = self.ingest_s
                 stats["bus_wait_s"] = wait_s
                 stats["workers"] = float(len(self.workers))
                 recorder.record(self.core.step, stats)

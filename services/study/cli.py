@@ -17,7 +17,7 @@ from services.study.runner import Job, execute, run_argv
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coaegis study", description="run a seeds x modes grid of co-design runs "
                                 "(resumable) and aggregate them into figures, study.md and study.json")
-    p.add_argument("case", help="case study: smd or ppf")
+    p.add_argument("case", help="case study: smd, ppf or glider")
     p.add_argument("--seeds", type=int, default=5, help="number of seeds: runs seeds 0..N-1 (default 5)")
     p.add_argument("--modes", default="gmm,uniform", help="comma-separated modes (default gmm,uniform)")
     p.add_argument("--design", default="", help="the design for mode fixed, e.g. k=0.5,c=-0.2")

@@ -1,0 +1,1 @@
+"""`coaegis loadgen`: synthetic rollout workers speaking the real protocol, for scale tests."""

@@ -1,0 +1,3 @@
+from services.loadgen.service import main
+
+main()
