@@ -19,6 +19,7 @@ markdown tables.
 Target: >= 5e6 slot-steps/s at 1024 slots.
 
     OMP_NUM_THREADS=1 python benchmarks/ppf_sim.py
+    OMP_NUM_THREADS=1 python benchmarks/ppf_sim.py --slots 1024 --settings optimum --no-reset-table  # the target only
 """
 
 from __future__ import annotations
@@ -115,11 +116,14 @@ def main() -> None:
     parser.add_argument("--slots", type=int, nargs="+", default=[1, 16, 128, 1024])
     parser.add_argument("--seconds", type=float, default=1.0, help="approximate length of one timed run")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--settings", nargs="+", choices=("optimum", "mixed"), default=["optimum", "mixed"],
+                        help="which settings to time (e.g. only the target's, optimum)")
+    parser.add_argument("--no-reset-table", action="store_true", help="skip the reset() table")
     args = parser.parse_args()
     load0 = load_average()
 
     rows = []
-    for setting in ("optimum", "mixed"):
+    for setting in args.settings:
         for n in args.slots:
             r = run(n, setting, args.seconds, args.repeats)
             rows.append([setting, n, f"{r['slot_steps_per_s'] / 1e6:.2f}", f"{r['cpu_slot_steps_per_s'] / 1e6:.2f}",
@@ -133,10 +137,11 @@ def main() -> None:
     print(markdown_table(["setting", "slots", "M slot-steps/s (wall)", "M slot-steps/s (CPU)", "us/step (wall)",
                           "M slot-steps/s, steps without resets (median)", "us/step without resets",
                           "episodes ended per 1000 slot-steps"], rows))
-    resets = [[n, f"{r['us_per_slot']:.1f}", f"{r['cpu_us_per_slot']:.1f}"]
-              for n in args.slots for r in [reset_cost(n, args.repeats)]]
-    print("\nreset() of k slots at once, designs over the whole space\n")
-    print(markdown_table(["k", "us per slot (wall)", "us per slot (CPU)"], resets))
+    if not args.no_reset_table:
+        resets = [[n, f"{r['us_per_slot']:.1f}", f"{r['cpu_us_per_slot']:.1f}"]
+                  for n in args.slots for r in [reset_cost(n, args.repeats)]]
+        print("\nreset() of k slots at once, designs over the whole space\n")
+        print(markdown_table(["k", "us per slot (wall)", "us per slot (CPU)"], resets))
     print(f"\n{machine_note(load0)}")
 
 

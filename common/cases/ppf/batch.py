@@ -68,7 +68,10 @@ class PitchPlungeFlapBatch(SlotBatch):
         self.fixed_airspeed = np.full(n, np.nan)  # NaN: draw the airspeed at each reset
         self.airspeed = np.full(n, np.nan)  # airspeed of the running episode, m/s
         self.h_ref = np.zeros((n, T + 1))  # reference at t_k = k dt for the running episode
-        self.t = np.zeros(n, dtype=np.int64)
+        # t (steps into the episode) and the flat index of h_ref[slot, t[slot]], stacked so that
+        # step advances both with one operation
+        self._clock = np.zeros((2, n), dtype=np.int64)
+        self.t = self._clock[0]
         # [Ad | Bd] and [s; a], slot-last. At least two columns: with a single column einsum
         # would loop over j innermost and round differently, breaking the guarantee that a
         # slot's trajectory does not depend on the batch it is in (the spare column stays zero).
@@ -78,6 +81,10 @@ class PitchPlungeFlapBatch(SlotBatch):
         self._S_next = np.zeros((N_STATE + 1, width))
         self._ready = np.zeros(n, dtype=bool)  # reset since construction
         self._stale = np.zeros(n, dtype=bool)  # design changed mid-episode, matrices not yet rebuilt
+        self._all_ready = False  # cached self._ready.all() (slots never become unready)
+        self._any_stale = False  # cached self._stale.any()
+        # Views of each state buffer used by step (they swap every step), made once.
+        self._V, self._V_next = self._buffer_views(self._S, n), self._buffer_views(self._S_next, n)
         self._rows = np.arange(n)
         p = self.params
         # Random draws of a reset: airspeed, y and y' noise, hold durations, hold levels
@@ -90,11 +97,31 @@ class PitchPlungeFlapBatch(SlotBatch):
         self._t_grid = np.arange(T + 1) * p.dt
         self._ref = np.zeros(n)  # h_ref[slot, t[slot]]: the reference the slot currently observes
         self._ref_base = self._rows * (T + 1)  # flat index of h_ref[slot, 0]
-        self._limits = np.array([[self.params.h_limit], [self.params.angle_limit], [self.params.angle_limit]])
+        self._ref_index = self._clock[1]
+        self._ref_index[:] = self._ref_base
+        self._h_ref_flat = self.h_ref.reshape(-1)  # a view: h_ref is only ever written in place
+        self._t_max = 0  # max(t): no slot can reach the time limit before this does
+        # |h|, |alpha|, |beta| limits per slot: a full (3, n) array compares faster than a (3, 1) broadcast
+        self._limits = np.repeat([[p.h_limit], [p.angle_limit], [p.angle_limit]], n, axis=1)
         low, high = observation_bounds(self.params)
         # float32 bounds, the same numbers as the float32 Box of the Gymnasium wrapper
         self._obs_low = low.astype(np.float32)[:, None]
         self._obs_high = high.astype(np.float32)[:, None]
+        # step's scratch: the bounds per element of an (n, 9) observation (full arrays:
+        # broadcasting a (9,) row would loop 9 elements at a time), the slot-last float32
+        # observation (row 7, the airspeed, is written at resets only) and reductions.
+        self._obs_low_rows = np.ascontiguousarray(np.broadcast_to(low.astype(np.float32), (n, self.obs_dim)))
+        self._obs_high_rows = np.ascontiguousarray(np.broadcast_to(high.astype(np.float32), (n, self.obs_dim)))
+        self._obs_t = np.zeros((self.obs_dim, n), dtype=np.float32)
+        self._abs3 = np.empty((3, n))
+        self._inside3 = np.empty((3, n), dtype=bool)
+        self._inside = np.empty(n, dtype=bool)
+        self._tmp = np.empty(n)
+
+    @staticmethod
+    def _buffer_views(S: np.ndarray, n: int) -> tuple:
+        """(einsum output rows, then the n slots' action, h, beta', [h, alpha, beta], [y, y']) of a state buffer."""
+        return S[:N_STATE], S[N_STATE, :n], S[0, :n], S[5, :n], S[:3, :n], S[:6, :n]
 
     # -- configuration -----------------------------------------------------
 
@@ -107,6 +134,7 @@ class PitchPlungeFlapBatch(SlotBatch):
         self.designs[slots] = designs
         # Rebuilt lazily (next step), so set_designs followed by reset computes them once.
         self._stale[slots] = self._ready[slots]
+        self._any_stale = bool(self._stale.any())
 
     def set_airspeeds(self, slots, airspeeds) -> None:
         """Fix the airspeed (m/s, within [u_min, u_max]) of the slots' next episodes; NaN restores drawing.
@@ -122,11 +150,13 @@ class PitchPlungeFlapBatch(SlotBatch):
             raise ValueError(f"airspeed {speeds[bad][0]!r} is outside [{p.u_min}, {p.u_max}] m/s")
         self.fixed_airspeed[slots] = speeds
 
-    def _rebuild(self, slots: np.ndarray) -> None:
+    def _rebuild(self, slots: np.ndarray | slice) -> None:
         Ad, Bd = zoh_matrices(self.designs[slots], self.airspeed[slots], self.params)
         self._G[:, :N_STATE, slots] = Ad.transpose(1, 2, 0)
         self._G[:, N_STATE, slots] = Bd.T
-        self._stale[slots] = False
+        if self._any_stale:
+            self._stale[slots] = False
+            self._any_stale = bool(self._stale.any())
 
     # -- state access ------------------------------------------------------
 
@@ -178,26 +208,34 @@ class PitchPlungeFlapBatch(SlotBatch):
         # smd.sample_reference_schedule (tested), but transformed for all slots at once.
         nh = self._n_holds
         R = np.empty((len(slots), 7 + 2 * nh))
-        for k, slot in enumerate(slots):  # the only per-slot loop: each slot draws from its own stream
-            self.rngs[slot].random(out=R[k])
+        rngs = self.rngs
+        for row, slot in zip(R, slots.tolist()):  # the only per-slot loop: each slot draws from its own stream
+            rngs[slot].random(out=row)
         R *= self._draw_span
         R += self._draw_low
+        # A long ascending run (e.g. all slots after a shared truncation) is indexed as a slice:
+        # writing the (12, 13, n) matrices through a slice is several times faster.
+        if len(slots) >= 64 and slots[-1] - slots[0] == len(slots) - 1 and np.all(slots[1:] > slots[:-1]):
+            slots = slice(int(slots[0]), int(slots[-1]) + 1)
         fixed = self.fixed_airspeed[slots]
         self.airspeed[slots] = np.where(np.isnan(fixed), R[:, 0], fixed)
         # Hold j covers the grid points t_i with tau_j <= t_i < tau_{j+1} (tau_0 = 0, tau_j the
         # cumulative durations); the first point of hold j is the number of points below tau_j.
         # The nh holds always reach past the last point (see _n_holds), the last one ends there.
-        T1 = self.episode_steps + 1
-        bounds = np.zeros((len(slots), nh + 1), dtype=np.int64)
+        T1, k = self.episode_steps + 1, len(R)
+        bounds = np.zeros((k, nh + 1), dtype=np.int64)
         bounds[:, 1:nh] = np.searchsorted(self._t_grid, np.cumsum(R[:, 7 : 6 + nh], axis=1))
         bounds[:, nh] = T1
         levels = R[:, 7 + nh :]
-        self.h_ref[slots] = np.repeat(levels.ravel(), np.diff(bounds, axis=1).ravel()).reshape(len(slots), T1)
+        self.h_ref[slots] = np.repeat(levels.ravel(), np.diff(bounds, axis=1).ravel()).reshape(k, T1)
         self._rebuild(slots)
         self._S[:6, slots] = R[:, 1:7].T
         self._S[6:, slots] = 0.0  # lag states at rest, action slot cleared
         self.t[slots] = 0
+        self._t_max = int(self.t.max())
+        self._ref_index[slots] = self._ref_base[slots]
         self._ref[slots] = self.h_ref[slots, 0]
+        self._obs_t[7, slots] = self.airspeed[slots]
         self._ready[slots] = True
         return self._observe(slots)
 
@@ -209,38 +247,61 @@ class PitchPlungeFlapBatch(SlotBatch):
         bool, final_obs (n, 9) float32. Finished slots are auto-reset: obs holds their reset
         observation, final_obs the observation at the end of the step.
         """
-        if not self._ready.all():
-            raise RuntimeError(f"reset slots {np.flatnonzero(~self._ready).tolist()} before step")
+        if not self._all_ready:
+            if not self._ready.all():
+                raise RuntimeError(f"reset slots {np.flatnonzero(~self._ready).tolist()} before step")
+            self._all_ready = True
         u = np.asarray(actions, dtype=np.float64).reshape(self.n_slots)
-        if not math.isfinite(u.sum()) and not np.all(np.isfinite(u)):  # cheap test first
+        if not math.isfinite(np.dot(u, u)) and not np.all(np.isfinite(u)):  # cheap test first (dot: one BLAS call)
             raise ValueError("actions must be finite")
-        if self._stale.any():
+        if self._any_stale:
             self._rebuild(np.flatnonzero(self._stale))
-        p = self.params
+        p, n, T = self.params, self.n_slots, self.episode_steps
 
-        S, n = self._S, self.n_slots
-        np.maximum(np.minimum(u, 1.0), -1.0, out=S[N_STATE, :n])
-        np.einsum("ijn,jn->in", self._G, S, out=self._S_next[:N_STATE])
-        self._S, self._S_next = self._S_next, S
-        S = self._S
-        beta_dot = S[5, :n]
+        # In place on preallocated buffers and views: at 1024 slots every avoided temporary or
+        # view is a measurable part of a step.
+        _, a, _, _, _, _ = cur = self._V
+        np.minimum(u, 1.0, out=a)
+        np.maximum(a, -1.0, out=a)
+        np.einsum("ijn,jn->in", self._G, self._S, out=self._V_next[0])
+        self._S, self._S_next, self._V, self._V_next = self._S_next, self._S, self._V_next, cur
+        _, _, h, beta_dot, displacements, y = self._V
 
         # The post-transition plunge is charged against the reference in force during the
         # step, the one the policy saw when choosing a.
-        rewards = np.abs(self._ref - S[0, :n])
+        ref = self._ref
+        rewards = np.subtract(ref, h)
+        np.abs(rewards, out=rewards)
         np.subtract(p.reward_offset, rewards, out=rewards)
-        rewards -= p.beta_dot_weight * (beta_dot * beta_dot)
-        self.t += 1
-        self._ref = self.h_ref.ravel().take(self._ref_base + self.t)
+        penalty = np.multiply(beta_dot, beta_dot, out=self._tmp)
+        penalty *= p.beta_dot_weight
+        rewards -= penalty
+        self._clock += 1  # t and the reference's index
+        self._t_max += 1
+        self._h_ref_flat.take(self._ref_index, out=ref, mode="wrap")  # indices are valid; "wrap" is unbuffered
 
-        inside = (np.abs(S[:3, :n]) <= self._limits).all(axis=0)  # NaN counts as outside
+        np.abs(displacements, out=self._abs3)
+        np.less_equal(self._abs3, self._limits, out=self._inside3)  # NaN counts as outside
+        inside = np.logical_and.reduce(self._inside3, axis=0, out=self._inside)
         terminated = ~inside
-        truncated = (self.t >= self.episode_steps) & inside
+        if self._t_max >= T:
+            truncated = (self.t >= T) & inside
+            done = terminated | truncated
+        else:  # no slot is at the time limit yet
+            truncated = np.zeros(n, dtype=bool)
+            done = terminated
 
-        obs = self._observe(slice(0, n))
+        # Observation (see _observe): assembled slot-last in float32, transposed into the
+        # (n, 9) result, clipped there.
+        obs_t = self._obs_t
+        obs_t[:6] = y
+        obs_t[6] = ref
+        np.subtract(ref, h, out=obs_t[8])
+        obs = obs_t.T.copy()
+        np.minimum(obs, self._obs_high_rows, out=obs)
+        np.maximum(obs, self._obs_low_rows, out=obs)
         final_obs = obs.copy()
-        done = terminated | truncated
-        if done.any():
+        if np.count_nonzero(done):
             done_slots = np.flatnonzero(done)
             obs[done_slots] = self._reset(done_slots)
         return obs, rewards, terminated, truncated, final_obs
