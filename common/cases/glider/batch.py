@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from common.cases.glider import mission, thermals
-from common.cases.glider.aero import flow_angles, strip_loads
+from common.cases.glider.aero import SectionLoads, flow_angles
 from common.cases.glider.layout import GliderLayout, glider_layout
 from common.cases.glider.mjcf import glider_xml
 from common.cases.glider.params import GliderParams
@@ -46,20 +46,22 @@ def observation_bounds(params: GliderParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+# The rotation matrix of a unit quaternion [w, x, y, z], entry by entry (row-major):
+# R00 = 1 - 2 (yy + zz), R01 = 2 (xy - zw), ..., off the diagonal 2 (...), on it 1 - 2 (...).
+_QUAT_TERMS = ("yy+zz", "xy-zw", "xz+yw", "xy+zw", "xx+zz", "yz-xw", "xz-yw", "yz+xw", "xx+yy")
+_QUAT_A = [4 * "wxyz".index(t[0]) + "wxyz".index(t[1]) for t in _QUAT_TERMS]  # into the 4 x 4 products
+_QUAT_B = [4 * "wxyz".index(t[3]) + "wxyz".index(t[4]) for t in _QUAT_TERMS]
+_QUAT_SIGN = np.array([1.0 if t[2] == "+" else -1.0 for t in _QUAT_TERMS])
+_DIAGONAL = np.eye(3, dtype=bool).ravel()
+
+
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotation matrices (world from body) of unit quaternions (n, 4) = [w, x, y, z]."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    qq = (q[:, :, None] * q[:, None, :]).reshape(len(q), 16)  # every product q_i q_j
+    s = qq[:, _QUAT_A]
+    s += qq[:, _QUAT_B] * _QUAT_SIGN  # (exact: adding -b is subtracting b)
+    s *= 2.0
+    return np.where(_DIAGONAL, 1.0 - s, s).reshape(len(q), 3, 3)
 
 
 def euler_ned(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,28 +158,56 @@ class ThermalGliderBatch(SlotBatch):
         self.model = mujoco.MjModel.from_xml_string(glider_xml(layouts, p))
         self.data = mujoco.MjData(self.model)
         self._model_designs = self.designs.copy()
-        m, ns = self.model, 2 * p.n_sections
-        self._per_glider = 1 + ns  # bodies per glider
-        assert m.nbody == 1 + n * self._per_glider and m.nq == n * (7 + 2 * ns) and m.nv == n * (6 + 2 * ns)
+        m, d, ns = self.model, self.data, 2 * p.n_sections
+        self._per_glider = pg = 1 + ns  # bodies per glider
+        assert m.nbody == 1 + n * pg and m.nq == n * (7 + 2 * ns) and m.nv == n * (6 + 2 * ns)
         self._nq, self._nv = 7 + 2 * ns, 6 + 2 * ns
         # Per-section constants, shape (n, 2 n_sections): port sections then starboard ones.
         arr = lambda f: np.array([[f(L)] * ns for L in layouts])  # noqa: E731
         self._area = arr(lambda L: L.section_area).ravel()
-        self._chord = arr(lambda L: L.chord).ravel()
-        self._ar = arr(lambda L: L.aspect_ratio).ravel()
-        self._ac_ahead_of_cg = arr(lambda L: L.x_ac_local - L.x_cg_local).ravel()
-        self._polar = SectionPolar(p.aerofoil, self._ar)
-        self._section_root = np.repeat(1 + self._per_glider * np.arange(n), ns)  # each section's glider body
         side = np.r_[np.ones(p.n_sections), -np.ones(p.n_sections)]
-        r_ac = np.zeros((n, ns, 3))
-        r_ac[:, :, 0] = arr(lambda L: L.x_ac_local)
-        r_ac[:, :, 1] = arr(lambda L: L.b_bar / 2) * side
-        self._r_ac_t = r_ac.reshape(-1, 3).T.copy()  # component-major (3, N)
+        self._r_ac_x = arr(lambda L: L.x_ac_local)  # aerodynamic centre in the section frame, m
+        self._r_ac_y = arr(lambda L: L.b_bar / 2) * side  # (its z is 0)
         self._spring_ref = np.zeros(2 * ns)  # hinge qpos of the undeformed wing (bend, twist per section)
         self._spring_ref[0] = p.dihedral
         self._spring_ref[1] = -p.incidence
         self._spring_ref[2 * p.n_sections] = -p.dihedral
         self._spring_ref[2 * p.n_sections + 1] = -p.incidence
+        # The loads see sections as (n, 2, n_sections) so an elevon angle (n, 2, 1) broadcasts.
+        shape = (n, 2, p.n_sections)
+        self._loads = SectionLoads(self._area.reshape(shape), arr(lambda L: L.chord).reshape(shape),
+                                   arr(lambda L: L.x_ac_local - L.x_cg_local).reshape(shape), p.aerofoil,
+                                   p.rho_air, SectionPolar(p.aerofoil, arr(lambda L: L.aspect_ratio).ravel()),
+                                   p.quasi_steady_pitch)
+        self._loads_out = self._loads.load.reshape(3, n, ns)  # body (F_x, M_y, F_z)
+        # Views of MuJoCo's per-body arrays restricted to the wing sections, component-major
+        # (k, n, 2 n_sections); they stay valid as long as self.data does.
+        sec = lambda a: a[1:].reshape(n, pg, a.shape[1])[:, 1:, :]  # noqa: E731
+        self._mj_xmat = sec(d.xmat).transpose(2, 0, 1)
+        self._mj_xpos = sec(d.xpos).transpose(2, 0, 1)
+        # cvel = [omega, v] (spatial velocity about the subtree centre of mass of the glider's
+        # root body), as [a, j] with j = 0 the linear and j = 1 the angular velocity.
+        self._mj_cvel = sec(d.cvel).reshape(n, ns, 2, 3).transpose(3, 2, 0, 1)[:, ::-1]
+        self._mj_com = d.subtree_com[1::pg].T[:, :, None]  # each glider's (3, n, 1)
+        xfrc = sec(d.xfrc_applied).transpose(2, 0, 1)
+        self._mj_force, self._mj_torque = xfrc[:3], xfrc[3:]
+        self._qpos_view = d.qpos.reshape(n, self._nq)
+        self._qvel_view = d.qvel.reshape(n, self._nv)
+        # Work arrays of the per-physics-step kinematics (component-major, see _section_kinematics).
+        N = (n, ns)
+        self._R = np.empty((3, 3) + N)  # R[a, b] world from section
+        self._p_ac = np.empty((3,) + N)
+        self._r = np.empty((5,) + N)  # p_ac - com; rows 3, 4 repeat rows 0, 1 (cross products)
+        # y[a, k], world axes a: k = 0 the velocity of the aerodynamic centre (relative to the air
+        # once the wind is subtracted), k = 1 the angular velocity (its rows 3, 4 repeat 0, 1 for
+        # the cross product), k = 2 the air velocity again, so that body[k] = sum_a R[a, k] y[a, k]
+        # is (u, q, w): the body x velocity, the body y rate and the body z velocity.
+        self._y = np.empty((5, 3) + N)
+        self._body = np.empty((3,) + N)
+        # The loads' inputs: (u, w) and q.
+        self._uw, self._q = self._body[0::2].reshape((2,) + shape), self._body[1].reshape(shape)
+        self._tmp3, self._tmp3b = np.empty((3,) + N), np.empty((3,) + N)
+        self._move = np.empty((n, 2))
         if old is not None:
             self.data.qpos[:], self.data.qvel[:] = old[0], old[1]
             self.data.time = old[2]
@@ -185,74 +215,65 @@ class ThermalGliderBatch(SlotBatch):
 
     # -- views into MuJoCo's arrays ----------------------------------------
 
-    def _sections(self, array: np.ndarray) -> np.ndarray:
-        """(n * 2 n_sections, k) view of a per-body MuJoCo array restricted to the wing sections."""
-        k = array.shape[1]
-        return array[1:].reshape(self.n_slots, self._per_glider, k)[:, 1:, :].reshape(-1, k)
-
     def _qpos(self) -> np.ndarray:
-        return self.data.qpos.reshape(self.n_slots, self._nq)
+        return self._qpos_view
 
     def _qvel(self) -> np.ndarray:
-        return self.data.qvel.reshape(self.n_slots, self._nv)
+        return self._qvel_view
 
     # -- physics -----------------------------------------------------------
 
-    def _section_kinematics(self):
-        """Component-major kinematics of every wing section from the last mj_step1 / mj_forward:
-        R (9, N) rotation entries R[3a + b] (world from section), the aerodynamic centres' world
-        positions (3, N), their world velocities (3, N) and the sections' angular velocities
-        (3, N, world axes). Component-major rows keep every operation a contiguous 1-D one."""
-        d = self.data
-        R = self._sections(d.xmat).T.copy()
-        x = self._sections(d.xpos).T
-        r_ac = self._r_ac_t
-        p_ac = np.empty((3, R.shape[1]))
-        for a in range(3):
-            p_ac[a] = x[a] + R[3 * a] * r_ac[0] + R[3 * a + 1] * r_ac[1]  # r_ac has no z component
-        cvel = self._sections(d.cvel).T
-        # cvel is the spatial velocity about the subtree centre of mass of the glider's root body.
-        com = d.subtree_com[self._section_root].T
-        omega = cvel[:3]
-        r = p_ac - com
-        v = cvel[3:].copy()  # + omega x r, written out
-        v[0] += omega[1] * r[2] - omega[2] * r[1]
-        v[1] += omega[2] * r[0] - omega[0] * r[2]
-        v[2] += omega[0] * r[1] - omega[1] * r[0]
-        return R, p_ac, v, omega
+    def _section_kinematics(self) -> np.ndarray:
+        """Kinematics of every wing section from the last mj_step1 / mj_forward into the work
+        arrays: rotations R (world from section), aerodynamic-centre positions p_ac, their
+        velocities and the sections' angular velocities (world axes). Returns p_ac (3, n, 2 n_sec), m.
+        Component-major arrays keep every operation one numpy call on contiguous rows."""
+        R, p_ac, r, y, t = self._R, self._p_ac, self._r, self._y, self._tmp3
+        np.copyto(R.reshape(9, *R.shape[2:]), self._mj_xmat)
+        np.multiply(R[:, 0], self._r_ac_x, out=p_ac)  # p_ac = x + R r_ac, r_ac = (x, y, 0)
+        p_ac += self._mj_xpos
+        np.multiply(R[:, 1], self._r_ac_y, out=t)
+        p_ac += t
+        np.subtract(p_ac, self._mj_com, out=r[:3])
+        r[3:] = r[:2]
+        np.copyto(y[:3, :2], self._mj_cvel)
+        omega, v = y[:, 1], y[:3, 0]
+        omega[3:] = omega[:2]
+        # v_ac = v_com + omega x r: rows (w1 r2 - w2 r1, w2 r0 - w0 r2, w0 r1 - w1 r0).
+        np.multiply(omega[1:4], r[2:5], out=t)
+        np.multiply(omega[2:5], r[1:4], out=self._tmp3b)
+        t -= self._tmp3b
+        v += t
+        return p_ac
 
-    @staticmethod
-    def _to_body(R: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """R^T x for component-major R (9, N) and x (3, N)."""
-        return np.stack([R[b] * x[0] + R[3 + b] * x[1] + R[6 + b] * x[2] for b in range(3)])
-
-    @staticmethod
-    def _to_world(R: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """R x for component-major R (9, N) and x (3, N)."""
-        return np.stack([R[3 * a] * x[0] + R[3 * a + 1] * x[1] + R[3 * a + 2] * x[2] for a in range(3)])
-
-    def _apply_loads(self, wind_z: np.ndarray, kinematics=None) -> np.ndarray:
-        """Write the aerodynamic loads of the current kinematics (`_section_kinematics()`, computed
-        here unless given) into xfrc_applied; returns alpha_e (N,)."""
-        p = self.params
-        R, _, v, omega = kinematics if kinematics is not None else self._section_kinematics()
-        v[2] -= wind_z
-        vb = self._to_body(R, v)
-        delta = np.repeat(self.delta, p.n_sections, axis=1).ravel()
-        omega_b = self._to_body(R, omega).T if p.quasi_steady_pitch else None
-        force, moment, _, alpha_e = strip_loads(vb.T, delta, self._area, self._chord, self._ar, self._ac_ahead_of_cg,
-                                               p.aerofoil, p.rho_air, omega_b, self._polar)
-        shape = (self.n_slots, self._per_glider - 1, 3)
-        xfrc = self.data.xfrc_applied[1:].reshape(self.n_slots, self._per_glider, 6)  # a view
-        xfrc[:, 1:, :3] = self._to_world(R, force.T).T.reshape(shape)
-        xfrc[:, 1:, 3:] = self._to_world(R, moment.T).T.reshape(shape)
-        return alpha_e
+    def _apply_loads(self, wind_z: np.ndarray, have_kinematics: bool = False) -> np.ndarray:
+        """Write the aerodynamic loads into xfrc_applied, in vertical wind wind_z (n * 2 n_sections,
+        m/s) at the aerodynamic centres; the kinematics are computed here unless
+        `have_kinematics` (`_section_kinematics()` already ran for this state).
+        Returns alpha_e (n * 2 n_sections,) rad, a view overwritten by the next call."""
+        if not have_kinematics:
+            self._section_kinematics()
+        R, y, body = self._R, self._y, self._body
+        v_z = y[2, 0]
+        v_z -= wind_z.reshape(v_z.shape)  # velocity relative to the air
+        y[:3, 2] = y[:3, 0]
+        np.multiply(R[0], y[0], out=body)  # R^T, component by component
+        np.multiply(R[1], y[1], out=self._tmp3)
+        body += self._tmp3
+        np.multiply(R[2], y[2], out=self._tmp3)
+        body += self._tmp3
+        _, _, _, _, alpha_e = self._loads(self._uw, self._q, self.delta[:, :, None])
+        # World loads R (F_x, 0, F_z) and R (0, M_y, 0), from the body components that are not
+        # zero (leaving out the products with zero can only change the sign of a zero load).
+        world = y[:3]  # (its velocities are used up)
+        np.multiply(R, self._loads_out, out=world)
+        np.add(world[:, 0], world[:, 2], out=self._mj_force)
+        np.copyto(self._mj_torque, world[:, 1])
+        return alpha_e.reshape(-1)
 
     def _section_wind(self, p_ac: np.ndarray) -> np.ndarray:
-        """Vertical wind (N,) at the aerodynamic centres p_ac (3, N)."""
-        x = p_ac[0].reshape(self.n_slots, -1)
-        y = p_ac[1].reshape(self.n_slots, -1)
-        return thermals.vertical_wind(x, y, self.thermals, self.params.field_size).ravel()
+        """Vertical wind (n, 2 n_sections), m/s, at the aerodynamic centres p_ac (3, n, 2 n_sections)."""
+        return thermals.vertical_wind(p_ac[0], p_ac[1], self.thermals, self.params.field_size)
 
     def nose_state(self):
         """Flight state at the nose of every glider: a dict of (n,) arrays (SI, NED angles)."""
@@ -317,17 +338,21 @@ class ThermalGliderBatch(SlotBatch):
         mujoco.mj_forward(self.model, self.data)
         return self._observe()[slots]
 
-    def _observe(self, state=None) -> np.ndarray:
-        s = state if state is not None else self.nose_state()
+    def _waypoint_geometry(self, s) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal distance (m) to each slot's waypoint from the nose state s, and its bearing
+        relative to the heading (rad, (-pi, pi])."""
         dn = self.waypoint[:, 0] - s["north"]
         dw = self.waypoint[:, 1] - s["west"]
-        dist = np.hypot(dn, dw)
-        rel = wrap_angle(mission.bearing_to(0.0, 0.0, dn, dw) - s["yaw"])
+        return np.hypot(dn, dw), wrap_angle(mission.bearing_to(0.0, 0.0, dn, dw) - s["yaw"])
+
+    def _observe(self, state=None, waypoint_geometry=None) -> np.ndarray:
+        s = state if state is not None else self.nose_state()
+        dist, rel = waypoint_geometry if waypoint_geometry is not None else self._waypoint_geometry(s)
         obs = np.stack([s["airspeed"], s["alpha"], s["beta"], s["roll"], s["pitch"], s["p"], s["q"], s["r"],
                         s["altitude"], s["climb_rate"], dist, np.sin(rel), np.cos(rel), self.delta[:, 0],
                         self.delta[:, 1], 1.0 - self.t / self.episode_steps], axis=1).astype(np.float32)
-        np.nan_to_num(obs, copy=False, nan=0.0)
-        return np.clip(obs, self._obs_low, self._obs_high)
+        obs[np.isnan(obs)] = 0.0
+        return np.clip(obs, self._obs_low, self._obs_high, out=obs)
 
     def step(self, actions):
         """Advance every slot by control_dt with the elevon commands held.
@@ -348,19 +373,22 @@ class ThermalGliderBatch(SlotBatch):
         warnings_before = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         broken = np.zeros(self.n_slots, dtype=bool)
         wind = None
+        delta, move, qvel = self.delta, self._move, self._qvel()
         for _ in range(p.control_substeps):
             mujoco.mj_step1(m, d)
-            kinematics = self._section_kinematics()
+            p_ac = self._section_kinematics()
             if wind is None:
-                wind = self._section_wind(kinematics[1])
-            self.delta += np.minimum(np.maximum(command - self.delta, -max_move), max_move)
-            alpha_e = self._apply_loads(wind, kinematics)
+                wind = self._section_wind(p_ac)
+            np.subtract(command, delta, out=move)  # rate limit
+            np.maximum(move, -max_move, out=move)
+            np.minimum(move, max_move, out=move)
+            delta += move
+            alpha_e = self._apply_loads(wind, have_kinematics=True)
             mujoco.mj_step2(m, d)
             # A glider that comes apart (a folding wing, a violent tumble) is parked before its
             # numbers can grow to where MuJoCo would reset the whole batch; it ends as a crash.
-            qvel = self._qvel()
-            bad = ~(np.abs(qvel) <= _MAX_DOF_SPEED).all(axis=1)
-            if bad.any():
+            if not (qvel.max() <= _MAX_DOF_SPEED and qvel.min() >= -_MAX_DOF_SPEED):  # (or a NaN)
+                bad = ~(np.abs(qvel) <= _MAX_DOF_SPEED).all(axis=1)
                 rows = np.flatnonzero(bad)
                 broken[rows] = True
                 qvel[rows] = 0.0
@@ -375,10 +403,7 @@ class ThermalGliderBatch(SlotBatch):
     def _finish_step(self, mean_alpha_e: np.ndarray, broken: np.ndarray):
         p = self.params
         s = self.nose_state()
-        dn = self.waypoint[:, 0] - s["north"]
-        dw = self.waypoint[:, 1] - s["west"]
-        dist = np.hypot(dn, dw)
-        rel = wrap_angle(mission.bearing_to(0.0, 0.0, dn, dw) - s["yaw"])
+        dist, rel = geometry = self._waypoint_geometry(s)
         closure = self.prev_distance - dist
         reached = dist < p.waypoint_radius
         self.mean_alpha_e = mean_alpha_e
@@ -393,7 +418,8 @@ class ThermalGliderBatch(SlotBatch):
         terms = mission.reward_terms(reached=reached & ~failed, failed=failed, alpha=s["alpha"], theta=s["pitch"],
                                      beta=s["beta"], heading_error=rel, q=s["q"], thermal=s["wind"],
                                      climb_rate=s["climb_rate"], closure=closure)
-        weighted = np.nan_to_num(terms * self._weights[:, None], nan=0.0, posinf=0.0, neginf=0.0)
+        weighted = terms * self._weights[:, None]
+        weighted[~np.isfinite(weighted)] = 0.0
         rewards = np.zeros(self.n_slots)
         for row in weighted:  # term by term, so a slot's sum never depends on the batch size
             rewards += row
@@ -410,13 +436,13 @@ class ThermalGliderBatch(SlotBatch):
             rel_new = (2.0 * u[1] - 1.0) * 2.0 * math.pi
             self.waypoint[slot] = mission.place_waypoint(s["north"][slot], s["west"][slot], s["yaw"][slot], d_new,
                                                          rel_new)
-        dn = self.waypoint[:, 0] - s["north"]
-        dw = self.waypoint[:, 1] - s["west"]
-        self.prev_distance = np.hypot(dn, dw)
+        if hit.size:
+            geometry = self._waypoint_geometry(s)  # towards the new waypoints
+        self.prev_distance = geometry[0]
 
         terminated = failed
         truncated = (self.t >= self.episode_steps) & ~failed
-        obs = self._observe(s)
+        obs = self._observe(s, geometry)
         final_obs = obs.copy()
         done = terminated | truncated
         if done.any():

@@ -93,27 +93,99 @@ def section_coefficients(alpha, delta, aerofoil: Aerofoil, aspect_ratio):
 
 class SectionPolar:
     """section_coefficients for a fixed set of sections, fast on the hot path: the linear branch
-    for every section, the post-stall branches only for the (usually few) stalled ones."""
+    for every section, the post-stall branch only for the (usually few) stalled sections and
+    only on their own side, with the Viterna coefficients precomputed per section. Equal to
+    section_coefficients to rounding (angles inside (-pi, pi) are not re-wrapped); a stalled
+    section gets exactly section_coefficients' arithmetic on its angle."""
 
     def __init__(self, aerofoil: Aerofoil, aspect_ratio):
-        self.aerofoil = aerofoil
+        af = self.aerofoil = aerofoil
         self.aspect_ratio = np.asarray(aspect_ratio, dtype=np.float64)
-        self._gain = aerofoil.cl_delta / aerofoil.cl_alpha
+        self.flap_gain = af.cl_delta / af.cl_alpha
+        self._alpha_stall, self._alpha_stall_neg = af.alpha_stall, af.alpha_stall_neg
+        self._n = self.aspect_ratio.size
+        cd_max = viterna_cd_max(self.aspect_ratio)
+        cd_pos, cd_neg = af.linear_cd(af.cl_stall), af.linear_cd(af.cl_stall_neg)
+        self._cd_pi = 0.5 * (cd_pos + cd_neg)
+        # What section_coefficients passes to _post_stall for either side, [positive, negative]:
+        # the negative side is evaluated at |alpha| with the sign of the lift reversed.
+        sides = [(af.alpha_stall, af.cl_stall, cd_pos), (-af.alpha_stall_neg, -af.cl_stall_neg, cd_neg)]
+        self._stall_angle = np.array([a_s for a_s, _, _ in sides])
+        self._tail_lift = np.array([-_REVERSED_LIFT * cl_s for _, cl_s, _ in sides])
+        self._tail_drag_step = np.array([cd_s - self._cd_pi for _, _, cd_s in sides])
+        # Viterna coefficients (a1 * 2, a2, b1, b2) of section i on side k at column k N + i.
+        table = [viterna_coefficients(a_s, cl_s, cd_s, cd_max) for a_s, cl_s, cd_s in sides]
+        self._viterna = np.concatenate([np.stack([a1 * 2.0, a2, b1, b2]) for a1, a2, b1, b2 in table], axis=1)
 
     def __call__(self, alpha, delta):
         """(cl, cd, cm, alpha_e), equal to section_coefficients(alpha, delta, aerofoil, aspect_ratio)."""
         af = self.aerofoil
-        alpha_e = alpha + delta * self._gain
-        outside = np.flatnonzero(~(np.abs(alpha_e) < np.pi))
-        if outside.size:  # only those rows: wrapping is not the identity in floating point
-            alpha_e[outside] = wrap_angle(alpha_e[outside])
-        cl = af.cl0 + af.cl_alpha * alpha_e
-        dev = cl - af.cl_min_drag
-        cd = af.cd0 + af.k_cd * (dev * dev)
-        stalled = (alpha_e > af.alpha_stall) | (alpha_e < af.alpha_stall_neg)
-        if stalled.any():
-            rows = np.flatnonzero(stalled)
-            cl_s, cd_s, _, _ = section_coefficients(alpha_e[rows], 0.0, af, self.aspect_ratio[rows])
-            cl[rows], cd[rows] = cl_s, cd_s
-        cm = af.cm0 + af.cm_delta * delta
-        return cl, cd, cm, alpha_e
+        alpha_e = alpha + delta * self.flap_gain
+        cl, cd = np.empty_like(alpha_e), np.empty_like(alpha_e)
+        self.lift_drag(alpha_e, cl, cd)
+        return cl, cd, af.cm0 + af.cm_delta * delta, alpha_e
+
+    def lift_drag(self, alpha_e: np.ndarray, cl: np.ndarray, cd: np.ndarray) -> None:
+        """Lift and drag coefficients (written into cl, cd, (N,)) at the effective angles alpha_e
+        (N,) rad (alpha + delta cl_delta / cl_alpha), which are wrapped to (-pi, pi] in place."""
+        af = self.aerofoil
+        stalled_rows = None
+        lo, hi = alpha_e.min(), alpha_e.max()
+        # The common case, every section in the linear range, takes these two reductions; a NaN
+        # fails the tests and takes the general path.
+        if not (lo > self._alpha_stall_neg and hi < self._alpha_stall):
+            if not (lo > -np.pi and hi < np.pi):
+                outside = np.flatnonzero(~(np.abs(alpha_e) < np.pi))
+                if outside.size:  # only those rows: wrapping is not the identity in floating point
+                    alpha_e[outside] = wrap_angle(alpha_e[outside])
+            stalled_rows = np.flatnonzero((alpha_e > self._alpha_stall) | (alpha_e < self._alpha_stall_neg))
+        np.multiply(alpha_e, af.cl_alpha, out=cl)
+        cl += af.cl0
+        np.subtract(cl, af.cl_min_drag, out=cd)
+        cd *= cd
+        cd *= af.k_cd
+        cd += af.cd0
+        if stalled_rows is not None and stalled_rows.size:
+            self._stalled(alpha_e, stalled_rows, cl, cd)
+
+    def _stalled(self, alpha_e, rows, cl, cd) -> None:
+        """cl, cd of the stalled rows as section_coefficients(alpha_e[rows], 0, ...) gives them:
+        it wraps the angle once more, picks the branch by the wrapped angle and evaluates
+        _post_stall at |alpha| from that side's stall point (here with per-row side data)."""
+        af = self.aerofoil
+        a = wrap_angle(alpha_e[rows])
+        above, below = a > self._alpha_stall, a < self._alpha_stall_neg
+        if not (above | below).all():  # back inside the linear range after the wrap (an ulp)
+            lin = ~(above | below)
+            cl_lin = af.cl0 + af.cl_alpha * a[lin]
+            cl[rows[lin]], cd[rows[lin]] = cl_lin, af.linear_cd(cl_lin)
+            keep = ~lin
+            rows, a, below = rows[keep], a[keep], below[keep]
+        side = below.astype(np.intp)  # 0: beyond the positive stall, 1: beyond the negative one
+        a = np.abs(a)
+        a1x2, a2, b1, b2 = self._viterna[:, rows + self._n * side]
+        a_s = self._stall_angle[side]
+        mirrored = a > np.pi / 2
+        any_mirrored = mirrored.any()
+        am = np.where(mirrored, np.pi - a, a) if any_mirrored else a
+        am_v = np.maximum(am, a_s)  # keeps sin away from 0 where the tail branch is used instead
+        sin_a = np.sin(am_v)
+        cos_a = np.cos(am_v)
+        cl_v = a1x2 * sin_a
+        cl_v *= cos_a
+        t = a2 * cos_a
+        t *= cos_a
+        t /= sin_a
+        cl_v += t
+        cd_v = b1 * sin_a
+        cd_v *= sin_a
+        cd_v += b2 * cos_a
+        if any_mirrored:  # beyond 90 deg (the reversed-flow tail lies beyond it too)
+            cl_v = np.where(mirrored, -_REVERSED_LIFT * cl_v, cl_v)
+            tail = a > np.pi - a_s
+            if tail.any():
+                frac = np.clip((np.pi - a) / a_s, 0.0, 1.0)  # 1 at pi - a_s, 0 at pi
+                cl_v = np.where(tail, self._tail_lift[side] * frac, cl_v)
+                cd_v = np.where(tail, self._cd_pi + self._tail_drag_step[side] * frac, cd_v)
+        np.negative(cl_v, out=cl_v, where=below)
+        cl[rows], cd[rows] = cl_v, cd_v

@@ -46,7 +46,23 @@ def vertical_wind(x, y, thermals: np.ndarray, field_size: float) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)[..., None]
     y = np.asarray(y, dtype=np.float64)[..., None]
     cx, cy, r, w = (thermals[:, None, :, i] for i in range(4))
+    # (G, P, K) arrays, updated in place: at 128 gliders they hold 40 000 numbers each.
+    d2 = _minimum_image(x - cx, field_size)
+    dy = _minimum_image(y - cy, field_size)
+    d2 *= d2
+    dy *= dy
+    d2 += dy  # squared horizontal distance to each centre, m^2
+    np.negative(d2, out=d2)
+    d2 /= r * r
+    np.exp(d2, out=d2)
+    d2 *= w
+    return np.sum(d2, axis=-1)
+
+
+def _minimum_image(d: np.ndarray, field_size: float) -> np.ndarray:
+    """Offsets d (m, overwritten) wrapped to the nearest periodic image: mod(d + L/2, L) - L/2."""
     half = 0.5 * field_size
-    dx = np.mod(x - cx + half, field_size) - half
-    dy = np.mod(y - cy + half, field_size) - half
-    return np.sum(w * np.exp(-(dx * dx + dy * dy) / (r * r)), axis=-1)
+    d += half
+    np.mod(d, field_size, out=d)
+    d -= half
+    return d
