@@ -10,7 +10,7 @@ import pytest
 
 from common.cases.glider import GliderParams, ThermalGliderBatch, glider_layout, structure
 from common.cases.glider.aero import strip_loads
-from common.cases.glider.mjcf import clamped_wing_xml
+from common.cases.glider.mjcf import ARENA_BASE_BYTES, ARENA_BYTES_PER_GLIDER, clamped_wing_xml
 from common.cases.glider.params import Aerofoil
 from common.cases.glider.polar import SectionPolar, section_coefficients, viterna_coefficients
 
@@ -314,3 +314,17 @@ def test_roll_damping_matches_strip_theory_and_grows_with_aspect_ratio():
         assert l_p == pytest.approx(expected, rel=2e-2)
         damping.append(l_p)
     assert damping == sorted(damping) and damping[-1] > 4 * damping[0]
+
+
+def test_the_model_arena_grows_linearly_with_the_gliders_and_suffices():
+    """MuJoCo's default arena grows with nv^2 (1.7 GB at 128 gliders, unallocatable at 1024);
+    ours is linear in the glider count and a flight uses a small part of it."""
+    n = 24
+    b = ThermalGliderBatch(n, seeds=list(range(n)), params=GliderParams())
+    rng = np.random.default_rng(0)
+    b.set_designs(np.arange(n), np.c_[rng.uniform(0.04, 0.3, n), rng.uniform(4, 24, n)])
+    b.reset(np.arange(n))
+    for _ in range(10):
+        b.step(rng.uniform(-1, 1, (n, 2)))
+    assert b.model.narena == ARENA_BASE_BYTES + n * ARENA_BYTES_PER_GLIDER
+    assert 0 < b.data.maxuse_arena < b.model.narena / 10

@@ -15,6 +15,11 @@ from typing import Sequence
 from common.cases.glider.layout import GliderLayout
 from common.cases.glider.params import GliderParams
 
+# The model's arena (MuJoCo's per-step scratch memory): 1 MiB plus 64 KiB per glider, 20 times
+# what a step was measured to use (data.maxuse_arena: 2.6 KB at 1 glider, 353 KB at 128).
+ARENA_BASE_BYTES = 1 << 20
+ARENA_BYTES_PER_GLIDER = 1 << 16
+
 
 def _f(x: float) -> str:
     return repr(float(x))
@@ -54,6 +59,9 @@ def glider_xml(layouts: Sequence[GliderLayout], params: GliderParams, spacing: f
         '</option>',
         '<default><geom contype="0" conaffinity="0" group="1"/></default>',
         '<visual><global offwidth="640" offheight="480"/></visual>',
+        # MuJoCo's default arena grows with nv^2 (1.7 GB at 128 gliders, too much to allocate at
+        # 1024); without contacts or constraints a step uses about 3 KB of it per glider.
+        f'<size memory="{ARENA_BASE_BYTES + ARENA_BYTES_PER_GLIDER * len(layouts)}"/>',
         '<worldbody>',
         '<light pos="0 0 100" dir="0 0 -1" directional="true"/>',
         '<geom name="ground" type="plane" size="200 200 0.1" rgba="0.3 0.5 0.3 1" group="0"/>',
