@@ -164,10 +164,15 @@ class Bus:
         return {f"{t}/{r}": n for (t, r), n in sorted(self.rejected.items())}
 
     def close(self) -> None:
-        for entity in reversed(self._entities):
-            try:
-                entity.undeclare()
-            except Exception:  # already gone with the session
-                pass
-        self._entities.clear()
+        undeclare_all(self._entities)
         self.session.close()
+
+
+def undeclare_all(entities: list) -> None:
+    """Undeclare Zenoh subscribers, queryables and tokens, newest first, and forget them."""
+    for entity in reversed(entities):
+        try:
+            entity.undeclare()
+        except Exception:  # already gone with its session
+            pass
+    entities.clear()

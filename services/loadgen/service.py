@@ -27,7 +27,7 @@ from common import messages
 from common.atomic_io import atomic_write_text
 from common.cases import get_case
 from common.config import RunConfig
-from services.bus import zenoh_config
+from services.bus import undeclare_all, zenoh_config
 from services.keys import Keys, check_chunk
 from services.loadgen.core import SyntheticWorker
 from services.runtime import StopFlag, load_config, service_arguments, setup_logging
@@ -55,8 +55,9 @@ class LoadGenerator:
         # session index -> the workers it speaks for
         self.members = [self.workers[i::n_sessions] for i in range(n_sessions)]
         self.sessions, self._entities = [], []
-        self.encoded: dict[int, bytes] = {}  # id(fragment dict) -> its bytes, for repeated rounds
+        self.encoded: dict[int, tuple[dict, bytes]] = {}  # id(fragment) -> (it, its bytes), for repeated rounds
         self._decoded: dict[tuple[str, int], dict] = {}
+        self.encoded_version = -1
         self.check_next = True  # check the encoding of the first fragment only
         deadline = time.monotonic() + connect_timeout
         for s in range(n_sessions):
@@ -124,9 +125,10 @@ class LoadGenerator:
                     if id(frag) not in self.encoded:
                         # The first fragment is checked as a real worker checks every one; the
                         # rest come from the same code, and the learner checks them all anyway.
-                        self.encoded[id(frag)] = messages.encode("fragment", frag, check=self.check_next)
+                        # The entry keeps frag alive, so its id cannot be reused while cached.
+                        self.encoded[id(frag)] = (frag, messages.encode("fragment", frag, check=self.check_next))
                         self.check_next = False
-                    blobs.append(self.encoded[id(frag)])
+                    blobs.append(self.encoded[id(frag)][1])
                 t1 = time.perf_counter()
                 for blob in blobs:
                     session.put(self.keys.fragment(w.worker_id), blob)
@@ -136,8 +138,10 @@ class LoadGenerator:
                 self.stats["put_s"] += time.perf_counter() - t1
                 by_round = self.stats["round_s"]
                 by_round[str(msg["version"])] = by_round.get(str(msg["version"]), 0.0) + time.perf_counter() - t0
-            live = {id(f) for w in self.workers for f in w.answers}
-            self.encoded = {k: v for k, v in self.encoded.items() if k in live}
+            if msg["version"] != self.encoded_version:  # once per round, not once per session's copy
+                self.encoded_version = msg["version"]
+                live = {id(f) for w in self.workers for f in w.answers}
+                self.encoded = {k: v for k, v in self.encoded.items() if k in live}
         elif kind == "eval_request":
             for w in self.members[session_index]:
                 result = w.handle_eval(msg)
@@ -155,11 +159,7 @@ class LoadGenerator:
         return self.exit_code or 0
 
     def close(self) -> None:
-        for entity in reversed(self._entities):
-            try:
-                entity.undeclare()
-            except Exception:  # already gone with its session
-                pass
+        undeclare_all(self._entities)
         for session in self.sessions:
             session.close()
 

@@ -46,22 +46,20 @@ def observation_bounds(params: GliderParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-# The rotation matrix of a unit quaternion [w, x, y, z], entry by entry (row-major):
-# R00 = 1 - 2 (yy + zz), R01 = 2 (xy - zw), ..., off the diagonal 2 (...), on it 1 - 2 (...).
-_QUAT_TERMS = ("yy+zz", "xy-zw", "xz+yw", "xy+zw", "xx+zz", "yz-xw", "xz-yw", "yz+xw", "xx+yy")
-_QUAT_A = [4 * "wxyz".index(t[0]) + "wxyz".index(t[1]) for t in _QUAT_TERMS]  # into the 4 x 4 products
-_QUAT_B = [4 * "wxyz".index(t[3]) + "wxyz".index(t[4]) for t in _QUAT_TERMS]
-_QUAT_SIGN = np.array([1.0 if t[2] == "+" else -1.0 for t in _QUAT_TERMS])
-_DIAGONAL = np.eye(3, dtype=bool).ravel()
-
-
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotation matrices (world from body) of unit quaternions (n, 4) = [w, x, y, z]."""
-    qq = (q[:, :, None] * q[:, None, :]).reshape(len(q), 16)  # every product q_i q_j
-    s = qq[:, _QUAT_A]
-    s += qq[:, _QUAT_B] * _QUAT_SIGN  # (exact: adding -b is subtracting b)
-    s *= 2.0
-    return np.where(_DIAGONAL, 1.0 - s, s).reshape(len(q), 3, 3)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def euler_ned(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
