@@ -112,6 +112,30 @@ class RunConfig:
         done = round_index * self.steps_per_round
         return min(self.n_step, (self.total_steps - done) // self.n_env)
 
+    def epoch_end_version(self, valid_from_version: int) -> int:
+        """The first policy version after the allocation epoch that starts at `valid_from_version`.
+
+        An epoch lasts until the next multiple of N_inner (mode=fixed keeps one allocation for
+        the whole run), and never past the run's last round."""
+        if self.mode == "fixed":
+            return self.num_rounds
+        return min((valid_from_version // self.n_inner + 1) * self.n_inner, self.num_rounds)
+
+    def epoch_steps_left(self, valid_from_version: int, version: int) -> int:
+        """Steps per slot from the start of round `version` to the end of its allocation epoch."""
+        return sum(self.round_steps(v) for v in range(version, self.epoch_end_version(valid_from_version)))
+
+    def check_episode_limit(self, episode_steps: int) -> None:
+        """Co-design learns from the episodes that finish inside an allocation epoch, and an
+        episode is only reported if it starts with its whole limit left (see the rollout
+        worker), so in mode=gmm one episode must fit in an epoch. Raises ConfigError."""
+        epoch = self.n_inner * self.n_step
+        if self.mode == "gmm" and epoch < episode_steps:
+            raise ConfigError(
+                f"n_step: an allocation epoch of n_inner x n_step = {self.n_inner} x {self.n_step} = {epoch} steps "
+                f"is shorter than the episode limit of {episode_steps} steps, so no episode would reach the "
+                f"design optimiser; raise n_step or n_inner, or set episode_steps <= {epoch}")
+
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "ppo"}
         d["ppo"] = self.ppo.to_dict()

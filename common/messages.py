@@ -207,12 +207,17 @@ def _decode_fragment(m: dict) -> dict:
     }
     if (np.abs(out["designs"]) > 1.0 + 1e-6).any():
         raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
-    n_done = int((out["terminations"] | out["truncations"]).sum())
     if not np.isin(out["episode_slots"], out["slots"]).all():
         raise MessageError("out_of_range", "episode_slots: an episode of a slot not in this fragment")
-    if out["episode_returns"].size != n_done:
-        raise MessageError("bad_shape",
-                           f"episode_returns: {out['episode_returns'].size} entries for {n_done} episode ends")
+    # A worker reports only some of the episodes that end (those that started with room to
+    # finish in their epoch), never more than a slot's episode ends.
+    ends = (out["terminations"] | out["truncations"]).sum(axis=0)
+    order = np.argsort(out["slots"], kind="stable")
+    column = order[np.searchsorted(out["slots"], out["episode_slots"], sorter=order)]
+    reported = np.bincount(column, minlength=n)
+    if (reported > ends).any():
+        slot = int(out["slots"][np.flatnonzero(reported > ends)[0]])
+        raise MessageError("bad_shape", f"episode_returns: more episodes than episode ends for slot {slot}")
     return out
 
 

@@ -15,6 +15,7 @@ SERVICES = {
     "optimiser": ("services.design_optimiser.service", "start the design optimiser of a distributed run"),
     "monitor": ("services.monitor.cli", "watch a run's design distribution live (web dashboard or terminal)"),
     "report": ("services.report.cli", "write paper-style figures of finished runs"),
+    "evaluate": ("services.report.evaluate", "fly finished runs' final designs on fresh episodes (fair comparison)"),
     "study": ("services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
     "analyse": ("services.analysis_cli", "critical-speed analysis of a design (pitch-plunge-flap)"),
     "router": ("services.router.cli", "run a Zenoh router for a multi-machine cluster"),
@@ -72,6 +73,7 @@ def cmd_run(argv: list[str]) -> int:
         from common.cases import get_case
 
         case = get_case(config.case, config.episode_steps)
+        config.check_episode_limit(case.episode_steps)
         if config.mode == "fixed":
             case.parse_design(config.design)
     except (ConfigError, ValueError) as exc:

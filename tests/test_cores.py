@@ -186,3 +186,58 @@ def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
     before = learner.step
     learner.update()
     assert learner.step - before == config.n_env * plan["n_steps"]
+
+
+def test_epoch_end_version_matches_the_optimisers_schedule():
+    for mode, extra in (("gmm", {}), ("uniform", {}), ("fixed", {"design": "k=0.5,c=0.0"})):
+        config = build_config("smd", overrides={"mode": mode, "n_env": 4, "n_step": 16, "n_inner": 3,
+                                                "total_steps": 4 * 16 * 10 + 4 * 8, **extra})
+        assert config.num_rounds == 11 and config.round_steps(10) == 8  # a shortened last round
+        optimiser = OptimiserCore(config, get_case("smd"))
+        starts = []
+        for version in range(config.num_rounds):
+            if optimiser.needs_new_epoch(version):
+                optimiser.new_allocation(version)
+                starts.append(version)
+        ends = starts[1:] + [config.num_rounds]
+        assert [config.epoch_end_version(s) for s in starts] == ends
+        assert config.epoch_steps_left(starts[-1], starts[-1]) == sum(map(config.round_steps, range(starts[-1], 11)))
+    assert starts == [0] and config.epoch_steps_left(0, 0) == 10 * 16 + 8  # fixed: one epoch
+
+
+def test_worker_reports_only_episodes_that_start_with_room_to_finish():
+    """Episodes cut by the epoch's end are never reported, so an episode that starts mid-epoch is
+    reported only if it started with the whole episode limit left: its outcome cannot decide."""
+    L, T, n_env = 30, 20, 16  # epoch of 3 x 20 = 60 steps; an episode needs 30 of them
+    config = build_config("ppf", overrides={"n_env": n_env, "n_step": T, "n_inner": 3, "episode_steps": L,
+                                            "total_steps": n_env * T * 6, "n_design": 4})
+    case = get_case("ppf", episode_steps=L)
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    worker = WorkerCore("w", config, case)
+    alloc = optimiser.new_allocation(0)
+    fragments, reported = [], []
+    for version in range(3):
+        worker.handle_weights(dict(learner.weights_message(), version=version))
+        plan = dict(learner.plan_round(["w"], alloc), version=version)
+        [(fragment, episodes)] = worker.handle_round(plan)
+        fragments.append(fragment)
+        reported += [(e["slot"], e["length"], e["return"]) for e in episodes]
+    rewards = np.concatenate([f["rewards"] for f in fragments])  # (60, n_env)
+    ended = np.concatenate([f["terminations"] | f["truncations"] for f in fragments])
+    expected, cut_short = [], 0
+    for slot in range(n_env):
+        start = 0
+        for t in np.flatnonzero(ended[:, slot]):
+            episode = (slot, int(t + 1 - start), float(rewards[start:t + 1, slot].sum()))
+            if 3 * T - start >= L:
+                expected.append(episode)
+            else:
+                cut_short += 1  # ended inside the epoch, but only because it was short
+            start = t + 1
+    reported, expected = sorted(reported), sorted(expected)
+    assert [r[:2] for r in reported] == [e[:2] for e in expected]
+    np.testing.assert_allclose([r[2] for r in reported], [e[2] for e in expected], rtol=1e-12)
+    # The case exercises both sides of the rule: episodes that start mid-epoch and are reported,
+    # and short ones the old rule (report whatever ends) would have counted.
+    assert any(length < L for _, length, _ in expected) and len(expected) > n_env // 2
+    assert cut_short > 0

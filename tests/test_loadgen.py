@@ -105,7 +105,8 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     exactly total_steps, every round is split over all eight, nothing is rejected, and the
     optimiser's best design beats the average of the synthetic return over the design box."""
     count = 8
-    config = build_config("smd", overrides={"n_env": 32, "n_step": 64, "n_inner": 1, "n_freeze": 1, "n_prune": 2,
+    config = build_config("smd", overrides={"n_env": 32, "n_step": 64, "episode_steps": 64, "n_inner": 1,
+                                            "n_freeze": 1, "n_prune": 2,
                                             "n_design": 4, "n_eval": 4, "total_steps": 32 * 64 * 12,
                                             "ppo.update_epochs": 1})
     (tmp_path / "config.toml").write_text(to_toml(config))
@@ -138,6 +139,8 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     stats = json.loads((tmp_path / "loadgen.json").read_text())
     assert stats["sessions"] == count and stats["rejected"] == 0 and stats["fragments_sent"] >= 12 * count
     assert stats["eval_results_sent"] > 0  # the optimiser evaluated on the synthetic workers
+    last = json.loads((tmp_path / "run" / "distribution.jsonl").read_text().splitlines()[-1])
+    assert last["n_updates"] >= 9  # every outer iteration past the warm start had episodes to learn from
     space = get_case("smd").design_space
     best = np.array([summary["best_design"][n] for n in space.names])
     uniform = np.random.default_rng(0).uniform(-1.0, 1.0, (4096, space.dim))  # normalised designs over the box

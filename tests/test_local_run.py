@@ -89,6 +89,16 @@ def test_bad_config_names_the_field_and_starts_nothing(tmp_path):
     assert result.returncode == 2 and "total_steps: must be a multiple of n_env=16" in result.stderr
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--mode", "fixed", "--design", "k=3,c=0")
     assert result.returncode == 2 and "'k': value 3 outside [-1, 1]" in result.stderr
+    # co-design needs an episode to fit in an allocation epoch (ppf episodes are 512 steps)
+    result = coaegis("run", "ppf", "--run-dir", str(tmp_path / "bad"), "--set", "n_inner=1")
+    assert result.returncode == 2 and "n_step: an allocation epoch of n_inner x n_step = 1 x 256" in result.stderr
+    assert not (tmp_path / "bad").exists()
+    # the optimiser started on its own (a cluster) refuses the same config before joining the bus
+    (tmp_path / "ppf.toml").write_text('case = "ppf"\nn_inner = 1\n')
+    result = subprocess.run([sys.executable, "-m", "services.design_optimiser", "--run", "r", "--config",
+                             str(tmp_path / "ppf.toml"), "--run-dir", str(tmp_path / "bad")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "n_step: an allocation epoch" in result.stderr
     assert not (tmp_path / "bad").exists()
 
 
@@ -213,7 +223,7 @@ def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_ru
 def test_ppf_case_runs_over_zenoh(tmp_path):
     result = coaegis("run", "ppf", "--workers", "2", "--run-dir", str(tmp_path / "ppf"), "--no-progress",
                      "--set", "n_env=4", "--set", "n_design=2", "--set", "n_inner=1", "--set", "n_freeze=1",
-                     "--set", "n_prune=1", "--set", "n_eval=2", "--total-steps", "4096")
+                     "--set", "n_prune=1", "--set", "n_eval=2", "--set", "episode_steps=256", "--total-steps", "4096")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((tmp_path / "ppf" / "summary.json").read_text())
     assert summary["case"] == "ppf" and summary["total_steps"] == 4096

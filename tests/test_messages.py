@@ -41,7 +41,8 @@ def samples() -> dict[str, dict]:
 
 
 def _build_samples() -> dict[str, dict]:
-    cfg = build_config("smd", overrides={"n_env": 4, "total_steps": 64, "n_step": 8, "n_design": 2, "n_eval": 2})
+    cfg = build_config("smd", overrides={"n_env": 4, "total_steps": 4 * 256 * 3, "n_step": 256, "n_design": 2,
+                                         "n_eval": 2})
     case = get_case("smd")
     learner, optimiser = LearnerCore(cfg, case), OptimiserCore(cfg, case)
     optimiser.incarnation = learner.incarnation
@@ -229,12 +230,14 @@ def raw_field(path, key, value):
     return mutate
 
 
-def add_done_flag(m):
-    """Mark one more (slot, step) as an episode end without adding its return."""
+def drop_done_flag(m):
+    """Clear the episode end of a slot whose episode is reported."""
+    slot = int(get_array(m, ("episode_slots",))[0])
+    column = int(np.flatnonzero(get_array(m, ("slots",)) == slot)[0])
     term, trunc = get_array(m, ("terminations",)), get_array(m, ("truncations",))
-    idx = np.flatnonzero(~(term | trunc).ravel())[0]
-    term.flat[idx] = True
+    term[:, column] = trunc[:, column] = False
     set_array(m, ("terminations",), term)
+    set_array(m, ("truncations",), trunc)
 
 
 def as_int_key(m):
@@ -337,7 +340,7 @@ MALFORMED = [
     C("fragment", arr("episode_returns", lambda a: np.append(a, -1.0)), "bad_shape",
       id="fragment-episode_returns-extra"),
     C("fragment", arr("episode_returns", lambda a: a[:-1]), "bad_shape", id="fragment-episode_returns-missing"),
-    C("fragment", add_done_flag, "bad_shape", id="fragment-episode-end-without-return"),
+    C("fragment", drop_done_flag, "bad_shape", id="fragment-episode-without-an-end"),
     C("fragment", put("sim_s", NAN), "non_finite", id="fragment-sim_s-nan"),
     C("fragment", put("policy_s", INF), "non_finite", id="fragment-policy_s-inf"),
     C("fragment", put("n_steps", True), "bad_type", id="fragment-n_steps-bool"),

@@ -20,7 +20,7 @@ import torch
 from common import messages
 from common.atomic_io import atomic_torch_save, atomic_write_text
 from common.cases import get_case
-from common.config import RunConfig
+from common.config import ConfigError, RunConfig
 from services.bus import Bus, Event
 from services.design_optimiser.core import OptimiserCore
 from services.runtime import (
@@ -229,6 +229,10 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     setup_logging("optimiser", args.log_level)
     config = load_config(args)
+    try:
+        config.check_episode_limit(get_case(config.case, config.episode_steps).episode_steps)
+    except ConfigError as exc:
+        sys.exit(f"error: {exc}")
     torch.set_num_threads(1)
     bus = open_bus(args)
     try:

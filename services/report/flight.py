@@ -7,11 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 
-from common.config import config_from_dict
-from common.ppo import PPOLearner, policy_from_state
 from services.report.data import RunData
 
 FLIGHT_SIZE = (10.0, 7.5)
@@ -35,20 +32,11 @@ def fly(run_dir: str | Path, design: dict[str, float], seed: int = 0) -> Flight:
     """One mission of the run's final policy (deterministic mean action) with `design`.
 
     Reads checkpoints/learner.pt (written at the end of every run) and config.toml."""
-    import tomllib
-
-    from common.cases import get_case
     from common.cases.glider import ThermalGliderBatch
+    from services.report.evaluate import load_final_policy
 
-    run_dir = Path(run_dir)
-    config = config_from_dict(tomllib.loads((run_dir / "config.toml").read_text()))
-    case = get_case("glider", config.episode_steps)
-    state = torch.load(run_dir / "checkpoints" / "learner.pt", weights_only=False)
+    _, case, policy = load_final_policy(run_dir)
     space = case.design_space
-    learner = PPOLearner(case.obs_dim, space.dim, case.act_dim, config.n_env, config.ppo, total_updates=1)
-    learner.load_state_dict(state["ppo"])
-    policy = policy_from_state(learner.policy_state(), case.obs_dim, space.dim, case.act_dim, config.ppo)
-
     x = space.from_mapping(design)
     sim = case.make_batch(1, [seed])
     assert isinstance(sim, ThermalGliderBatch)

@@ -25,9 +25,13 @@ class SlotGroup:
     depends only on (run seed, slot, epoch, the version it was made at), so where a slot runs
     never changes what it does. Rows that leave the worker mid-epoch stay in the simulator but
     are no longer stepped for a round or reported (they end with the epoch).
+
+    `reported` says, per row, whether the running episode will be reported when it ends: only
+    episodes that start with at least the episode limit left in the epoch are, so whether one
+    is reported is settled before its outcome is known (see `WorkerCore._rollout`).
     """
 
-    def __init__(self, worker: "WorkerCore", slots: np.ndarray, alloc: dict, version: int):
+    def __init__(self, worker: "WorkerCore", slots: np.ndarray, alloc: dict, version: int, steps_left: int):
         case, seed = worker.case, worker.config.seed
         generation = alloc["epoch"] if version == alloc["valid_from_version"] else 1_000_000 + version
         self.slots = np.array(sorted(int(x) for x in slots), np.int32)
@@ -42,6 +46,7 @@ class SlotGroup:
         self.episode_return = np.zeros(n)
         self.episode_length = np.zeros(n, np.int64)
         self.active = np.ones(n, bool)
+        self.reported = np.full(n, steps_left >= case.episode_steps)
 
 
 class WorkerCore:
@@ -101,13 +106,14 @@ class WorkerCore:
             self.groups, self.epoch = [], alloc["epoch"]  # every slot restarts at an epoch start
         todo = sorted(target - done)
         if todo:
-            self._regroup(np.array(todo, np.int32), alloc, version, first_piece=not done)
-            output = self._rollout(version, alloc["epoch"], msg["n_steps"], np.array(todo, np.int32))
+            steps_left = self.config.epoch_steps_left(alloc["valid_from_version"], version)
+            self._regroup(np.array(todo, np.int32), alloc, version, steps_left, first_piece=not done)
+            output = self._rollout(version, alloc["epoch"], msg["n_steps"], np.array(todo, np.int32), steps_left)
             self.outputs[(version, tuple(todo))] = output
             done.update(todo)
         return [o for k, o in sorted(self.outputs.items()) if k[0] == version and set(k[1]) <= target]
 
-    def _regroup(self, todo: np.ndarray, alloc: dict, version: int, first_piece: bool) -> None:
+    def _regroup(self, todo: np.ndarray, alloc: dict, version: int, steps_left: int, first_piece: bool) -> None:
         """Make every slot in `todo` an active row of some group; deactivate rows no longer ours."""
         wanted = set(todo.tolist())
         if first_piece:  # a normal round: what we hold and what we are given must match
@@ -116,10 +122,17 @@ class WorkerCore:
         held = {int(x) for g in self.groups for x in g.slots[g.active]}
         new = sorted(wanted - held)
         if new:
-            self.groups.append(SlotGroup(self, np.array(new, np.int32), alloc, version))
+            self.groups.append(SlotGroup(self, np.array(new, np.int32), alloc, version, steps_left))
 
-    def _rollout(self, version: int, epoch: int, T: int, todo: np.ndarray) -> tuple[dict, list[dict]]:
-        """Step every active row of the groups holding `todo` for T steps with policy `version`."""
+    def _rollout(self, version: int, epoch: int, T: int, todo: np.ndarray,
+                 steps_left: int) -> tuple[dict, list[dict]]:
+        """Step every active row of the groups holding `todo` for T steps with policy `version`.
+
+        `steps_left` counts the epoch's steps from this round's first. An episode still running
+        when the epoch ends is cut (the learner bootstraps it) and never reported, so reporting
+        every episode that ends would over-represent short ones, such as early crashes, among
+        those that start mid-epoch. An episode is reported only if it started with at least the
+        episode limit left in the epoch, which it then certainly finishes."""
         groups = [g for g in self.groups if np.isin(g.slots[g.active], todo).any()]
         order = np.concatenate([g.slots[g.active] for g in groups])
         if not np.array_equal(np.sort(order), todo):
@@ -155,7 +168,8 @@ class WorkerCore:
                 finals.append(final_obs[g.active])
                 g.episode_return += rewards
                 g.episode_length += 1
-                for i in np.flatnonzero((terminated | truncated) & g.active):
+                ended = terminated | truncated
+                for i in np.flatnonzero(ended & g.active & g.reported):
                     slot = int(g.slots[i])
                     index = self.episode_index.get(slot, 0)
                     self.episode_index[slot] = index + 1
@@ -165,8 +179,9 @@ class WorkerCore:
                                      "version": version, "component": int(g.components[i]),
                                      "design": g.designs[i].astype(np.float64), "return": float(g.episode_return[i]),
                                      "length": int(g.episode_length[i])})
-                g.episode_return[terminated | truncated] = 0.0
-                g.episode_length[terminated | truncated] = 0
+                g.episode_return[ended] = 0.0
+                g.episode_length[ended] = 0
+                g.reported[ended] = steps_left - (t + 1) >= self.case.episode_steps
             t2 = time.perf_counter()
             policy_s, sim_s = policy_s + (t1 - t0), sim_s + (t2 - t1)
             cut = buf["truncations"][t] & ~buf["terminations"][t]

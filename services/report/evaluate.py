@@ -1,0 +1,132 @@
+"""`coaegis evaluate RUN_DIR [RUN_DIR ...]`: each finished run's final design, flown by its final
+policy on fresh episodes that no optimiser saw.
+
+A run's `best_eval_return` is the best of its candidates, scored on the very n_eval episodes
+that chose it. In mode=uniform that is the maximum over N_design LHS designs, so the number is
+biased upwards (the winner's curse); gmm scores its few live components and fixed its one
+design. Flying every run's chosen design on the same fresh episodes (common random numbers:
+the episode seeds depend only on `--seed` and the episode's index) gives numbers that compare
+across modes and seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.cases import CaseSpec, get_case, slot_seed
+from common.config import ConfigError, RunConfig, config_from_dict
+from common.ppo import Policy, PPOLearner, policy_from_state
+
+REEVALUATION_STREAM = 3  # seed streams 0-2: env, action noise (workers), evaluation (optimiser)
+
+
+class EvaluateError(ValueError):
+    """A run directory that cannot be re-evaluated; the message names the directory and why."""
+
+
+def load_final_policy(run_dir: str | Path) -> tuple[RunConfig, CaseSpec, Policy]:
+    """The run's config, case and final policy (deterministic mean action), from
+    config.toml and checkpoints/learner.pt (written at the end of every run)."""
+    run_dir = Path(run_dir)
+    try:
+        config = config_from_dict(tomllib.loads((run_dir / "config.toml").read_text()))
+    except (OSError, tomllib.TOMLDecodeError, ConfigError) as exc:
+        raise EvaluateError(f"{run_dir}: no readable config.toml ({exc})") from None
+    case = get_case(config.case, config.episode_steps)
+    checkpoint = run_dir / "checkpoints" / "learner.pt"
+    if not checkpoint.exists():
+        raise EvaluateError(f"{run_dir}: no checkpoints/learner.pt (the run has not checkpointed)")
+    state = torch.load(checkpoint, weights_only=False)
+    space = case.design_space
+    learner = PPOLearner(case.obs_dim, space.dim, case.act_dim, config.n_env, config.ppo, total_updates=1)
+    learner.load_state_dict(state["ppo"])
+    return config, case, policy_from_state(learner.policy_state(), case.obs_dim, space.dim, case.act_dim, config.ppo)
+
+
+def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
+    return np.array([slot_seed(seed, j, REEVALUATION_STREAM) for j in range(episodes)], np.uint64)
+
+
+def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None) -> dict:
+    """Fly the finished run's best design on `episodes` fresh episodes (or on the episodes of
+    `seeds`, if given); returns the returns and their statistics."""
+    from services.rollout_worker.core import evaluate_designs
+
+    run_dir = Path(run_dir)
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        best = summary["best_design"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise EvaluateError(f"{run_dir}: not a finished run (summary.json with best_design: {exc})") from None
+    config, case, policy = load_final_policy(run_dir)
+    try:
+        design = case.design_space.from_mapping(best)
+    except (KeyError, ValueError) as exc:
+        raise EvaluateError(f"{run_dir}: best_design does not fit the {config.case} design space ({exc})") from None
+    seeds = episode_seeds(episodes, seed) if seeds is None else np.asarray(seeds, np.uint64)
+    episodes = len(seeds)
+    returns, lengths = evaluate_designs(case, policy, np.repeat(design[None], episodes, axis=0), seeds)
+    std = float(returns.std(ddof=1)) if episodes > 1 else math.nan
+    return {"run": summary.get("run", run_dir.name), "path": str(run_dir), "case": config.case, "mode": config.mode,
+            "seed": config.seed, "design": dict(best), "optimiser_return": summary.get("best_eval_return"),
+            "episodes": episodes, "mean": float(returns.mean()), "std": std, "sem": std / math.sqrt(episodes),
+            "mean_length": float(lengths.mean()), "returns": returns.tolist()}
+
+
+def _design_text(design: dict) -> str:
+    return ", ".join(f"{k}={v:.4g}" for k, v in design.items())
+
+
+def table(results: list[dict]) -> str:
+    """Markdown: one row per run, then the mean ± std over seeds of each mode's fresh-episode means."""
+    lines = ["| run | mode | seed | design | optimiser's evaluation | fresh episodes: mean ± s.e. | std "
+             "| mean length |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        opt = "–" if r["optimiser_return"] is None else f"{r['optimiser_return']:,.1f}"
+        lines.append(f"| {r['run']} | {r['mode']} | {r['seed']} | {_design_text(r['design'])} | {opt} | "
+                     f"{r['mean']:,.1f} ± {r['sem']:,.1f} | {r['std']:,.1f} | {r['mean_length']:.0f} |")
+    modes = sorted({r["mode"] for r in results})
+    lines += ["", "| mode | runs | fresh-episode mean, mean ± std over runs | optimiser's evaluation, mean over runs |",
+              "|---|---|---|---|"]
+    for mode in modes:
+        rs = [r for r in results if r["mode"] == mode]
+        means = np.array([r["mean"] for r in rs])
+        spread = f" ± {means.std(ddof=1):,.1f}" if len(rs) > 1 else ""
+        opts = [r["optimiser_return"] for r in rs if r["optimiser_return"] is not None]
+        opt = f"{np.mean(opts):,.1f}" if opts else "–"
+        lines.append(f"| {mode} | {len(rs)} | {means.mean():,.1f}{spread} | {opt} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="coaegis evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="finished run directories")
+    p.add_argument("--episodes", type=int, default=64, help="fresh episodes per run (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episode set, shared by every run (default 0)")
+    p.add_argument("--json", metavar="FILE", help="also write every return to FILE")
+    args = p.parse_args(argv)
+    if args.episodes < 2:
+        p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
+    torch.set_num_threads(1)
+    results = []
+    for run in args.runs:
+        try:
+            results.append(reevaluate(run, args.episodes, args.seed))
+        except EvaluateError as exc:
+            p.exit(2, f"error: {exc}\n")
+        print(f"evaluated {results[-1]['run']}: {results[-1]['mean']:,.1f}", file=sys.stderr)
+    print(table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

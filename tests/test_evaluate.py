@@ -1,0 +1,59 @@
+"""`coaegis evaluate`: a finished run's final design flown by its final policy on fresh episodes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from common.cases import slot_seed
+from services.design_optimiser.core import EVAL_STREAM
+from services.report.evaluate import episode_seeds, reevaluate
+
+
+def evaluate(*args):
+    return subprocess.run([sys.executable, "-m", "services.cli", "evaluate", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_reevaluation_on_the_optimisers_own_episodes_reproduces_its_final_score(short_run):
+    """The final evaluation scored the best design on n_eval episodes seeded by (run seed, j,
+    evaluation stream, evaluations before it); flying it again on those seeds gives its score."""
+    run_dir, summary = short_run
+    states = [json.loads(line) for line in (run_dir / "distribution.jsonl").read_text().splitlines()]
+    prunes = len(states[-1]["prune_events"])
+    assert prunes == 2  # the short study prunes twice, so the final evaluation is the third
+    n_eval = 4
+    seeds = [slot_seed(0, j, EVAL_STREAM, prunes) for j in range(n_eval)]
+    again = reevaluate(run_dir, seeds=np.array(seeds, np.uint64))
+    assert again["design"] == summary["best_design"] and again["episodes"] == n_eval
+    np.testing.assert_allclose(again["mean"], summary["best_eval_return"], rtol=1e-4)
+    fresh = reevaluate(run_dir, episodes=n_eval)
+    assert fresh["mean"] != again["mean"]  # other episodes, another score
+
+
+def test_evaluate_command_prints_a_table_and_writes_every_return(short_run, tmp_path):
+    run_dir, summary = short_run
+    result = evaluate(str(run_dir), "--episodes", "6", "--json", str(tmp_path / "out.json"))
+    assert result.returncode == 0, result.stderr
+    [row] = json.loads((tmp_path / "out.json").read_text())
+    assert len(row["returns"]) == 6 and row["mean"] == np.mean(row["returns"])
+    assert row["sem"] == np.std(row["returns"], ddof=1) / np.sqrt(6)
+    assert f"| {summary['run']} | gmm | 0 |" in result.stdout and "| gmm | 1 |" in result.stdout
+    # the same episode set whatever the run: seeds depend on --seed and the index only
+    assert np.array_equal(episode_seeds(6), episode_seeds(6))
+    assert not np.array_equal(episode_seeds(6), episode_seeds(6, 1))
+
+
+def test_evaluate_refuses_what_it_cannot_evaluate(short_run, tmp_path):
+    run_dir, _ = short_run
+    result = evaluate(str(tmp_path))
+    assert result.returncode == 2 and "not a finished run" in result.stderr
+    result = evaluate(str(run_dir), "--episodes", "1")
+    assert result.returncode == 2 and "--episodes: must be >= 2" in result.stderr
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    (unfinished / "summary.json").write_text(json.dumps({"best_design": {"k": 0.0, "c": 0.0}}))
+    (unfinished / "config.toml").write_text((run_dir / "config.toml").read_text())
+    result = evaluate(str(unfinished))
+    assert result.returncode == 2 and "no checkpoints/learner.pt" in result.stderr
