@@ -74,7 +74,7 @@ def test_bad_input_names_the_field(make, field):
 @pytest.mark.parametrize("args, field", [
     (["nope"], "CASE"), (["smd", "--seeds", "0"], "--seeds"), (["smd", "--modes", "gmm,x"], "--modes"),
     (["smd", "--modes", "fixed"], "--design"), (["smd", "--parallel", "0"], "--parallel"),
-    (["smd", "--workers", "0"], "--workers"),
+    (["smd", "--workers", "0"], "--workers"), (["smd", "--evaluate", "1"], "--evaluate"),
 ])
 def test_cli_rejects_bad_input_before_starting_anything(tmp_path, capsys, args, field):
     out = tmp_path / "study"
@@ -189,7 +189,8 @@ def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     out = tmp_path / "study"
     args = ["study", "smd", "--seeds", "2", "--modes", "gmm,fixed", "--design", DESIGN, "--workers", "1",
             "--parallel", "2", "--out", str(out), "--no-progress", "--total-steps", "4096", "--set", "n_env=8",
-            "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_eval=2"]
+            "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_eval=2",
+            "--evaluate", "4"]
     first = coaegis(*args, timeout=200)
     assert first.returncode == 0, first.stderr[-3000:]
     names = ["smd-gmm-s0", "smd-fixed-s0", "smd-gmm-s1", "smd-fixed-s1"]
@@ -215,6 +216,15 @@ def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     md = (out / "study.md").read_text()
     assert all(f"[`{n}`]({n}/)" in md and f"[`{f}`]({f})" in md for n in names for f in figures)
     assert f"{study['by_mode']['gmm']['final_eval_return']['mean']:.2f} ± " in md
+    # --evaluate 4: every run's best design on the same 4 fresh episodes, cached beside the runs
+    for rec in study["runs"]:
+        cached = json.loads((out / "evaluations" / f"{rec['dir']}.json").read_text())
+        assert cached["run"] == summaries[rec["dir"]]["run"] and len(cached["returns"]) == 4
+        assert rec["fresh_eval"] == {"episodes": 4, "mean": cached["mean"], "sem": cached["sem"]}
+        assert f"| {rec['fresh_eval']['mean']:.2f} ± {rec['fresh_eval']['sem']:.2f} |" in md
+    fixed_fresh = [r["fresh_eval"]["mean"] for r in study["runs"] if r["mode"] == "fixed"]
+    assert study["by_mode"]["fixed"]["fresh_eval_return"]["mean"] == pytest.approx(sum(fixed_fresh) / 2)
+    assert "fresh episodes (4), mean ± s.e." in md
     assert (out / "report.md").exists() and all((out / "logs" / f"{n}.log").exists() for n in names)
 
     def fingerprint():

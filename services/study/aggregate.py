@@ -49,6 +49,7 @@ def mode_statistics(rows: list[dict]) -> dict:
     return {"seeds": [r["seed"] for r in done],
             "failed_seeds": [r["seed"] for r in rows if r["status"] != "finished"],
             "final_eval_return": mean_std(r["final_eval_return"] for r in done),
+            "fresh_eval_return": mean_std(r["fresh_eval"]["mean"] for r in done if "fresh_eval" in r),
             "wall_time_s": {**wall, "total": sum(r["wall_time_s"] or 0.0 for r in done)},
             "final_design": {n: mean_std(r["best_design"][n] for r in done if n in r["best_design"]) for n in names}}
 

@@ -27,6 +27,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--total-steps", type=int, help="steps per run (default: the case preset)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config field of every run, as for coaegis run")
+    p.add_argument("--evaluate", type=int, default=0, metavar="N",
+                   help="also fly each finished run's best design on N fresh episodes, the same for every run "
+                        "(coaegis evaluate; cached in DIR/evaluations); 0: off (default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar from the runs")
     return p
 
@@ -50,6 +53,22 @@ def write_report(run_dirs: list[Path], out: Path) -> tuple[list[dict], list[str]
     return [{"file": name, "section": sec, "caption": cap} for sec, name, cap in report.figures], report.notes
 
 
+def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
+    """The run's best design on `episodes` fresh episodes (seed set 0), cached per run id and count."""
+    from services.report.evaluate import reevaluate
+
+    run_id = json.loads((run_dir / "summary.json").read_text())["run"]
+    path = cache / f"{run_dir.name}.json"
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached.get("run") == run_id and cached.get("episodes") == episodes:
+            return {k: cached[k] for k in ("episodes", "mean", "sem")}
+    result = reevaluate(run_dir, episodes)
+    cache.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(result) + "\n")
+    return {k: result[k] for k in ("episodes", "mean", "sem")}
+
+
 def main(argv: list[str] | None = None) -> None:
     sys.exit(run_study(sys.argv[1:] if argv is None else argv))
 
@@ -60,6 +79,8 @@ def run_study(argv: list[str]) -> int:
     try:
         spec = StudySpec(case=args.case, seeds=seed_range(args.seeds), modes=parse_modes(args.modes),
                          design=args.design, total_steps=args.total_steps, sets=tuple(args.set))
+        if args.evaluate != 0 and args.evaluate < 2:
+            raise StudyError(f"--evaluate: must be 0 (off) or >= 2 episodes (got {args.evaluate})")
         if args.parallel < 1:
             raise StudyError(f"--parallel: must be >= 1 (got {args.parallel})")
         workers = args.workers if args.workers is not None else max(1, (os.cpu_count() or 1) // args.parallel)
@@ -91,9 +112,20 @@ def run_study(argv: list[str]) -> int:
     did = {"skip": "skipped", "resume": "resumed", "start": "started"}
     records = [aggregate.run_record(r, read_summary(r.run_dir), did[states[r.name].action], codes.get(r.name))
                for r in runs]
+    evaluation_notes = []
+    if args.evaluate:
+        from services.report.evaluate import EvaluateError
+
+        for r, rec in zip(runs, records):
+            if rec["status"] == "finished":
+                try:
+                    rec["fresh_eval"] = fresh_evaluation(r.run_dir, out / "evaluations", args.evaluate)
+                except EvaluateError as exc:
+                    evaluation_notes.append(f"not evaluated on fresh episodes: {exc}")
     result = aggregate.aggregate(spec, runs, records)
     finished = [r.run_dir for r, rec in zip(runs, records) if rec["status"] == "finished"]
     result["figures"], result["notes"] = write_report(finished, out) if finished else ([], ["no finished run"])
+    result["notes"] = result["notes"] + evaluation_notes
     atomic_write_text(out / "study.json", json.dumps(result, indent=2) + "\n")
     atomic_write_text(out / "study.md", markdown.render(result))
     failed = [rec["dir"] for rec in records if rec["status"] != "finished"]

@@ -28,28 +28,39 @@ def render(study: dict) -> str:
              f"{finished} of {len(runs)} runs finished. ± is the sample standard deviation over seeds (n − 1). "
              "The same numbers are in `study.json`; `report.md` describes the figures.", ""]
     resumed = False
+    fresh = [r["fresh_eval"]["episodes"] for r in runs if "fresh_eval" in r]
+    fresh_head = f" fresh episodes ({fresh[0]}), mean ± s.e. |" if fresh else ""
+    if fresh:
+        lines += [f"\"Fresh episodes\": each run's best design flown by its final policy on the same {fresh[0]} "
+                  "episodes, which no run trained or was evaluated on (`coaegis evaluate`); the final evaluation "
+                  "return is the best of the run's candidates on the episodes that chose it.", ""]
     for mode in study["modes"]:
-        lines += [f"## Mode {mode}", "", "| seed | final evaluation return | best design | wall time [s] | run |",
-                  "|---|---|---|---|---|"]
+        lines += [f"## Mode {mode}", "", f"| seed | final evaluation return |{fresh_head} best design | wall time [s] "
+                  "| run |", "|---|---|" + ("---|" if fresh else "") + "---|---|---|"]
         for r in (r for r in runs if r["mode"] == mode):
             link = f"[`{r['dir']}`]({r['dir']}/)"
             if r["status"] != "finished":
-                lines.append(f"| {r['seed']} | not finished | – | – | {link} |")
+                lines.append(f"| {r['seed']} | not finished |{' – |' if fresh else ''} – | – | {link} |")
                 continue
             mark = " †" if r["resumed"] else ""
             resumed |= r["resumed"]
-            lines.append(f"| {r['seed']} | {_num(r['final_eval_return'])} | {_design(r['best_design'])} | "
+            cell = ""
+            if fresh:
+                f = r.get("fresh_eval")
+                cell = f" {_num(f['mean'])} ± {_num(f['sem'])} |" if f else " – |"
+            lines.append(f"| {r['seed']} | {_num(r['final_eval_return'])} |{cell} {_design(r['best_design'])} | "
                          f"{_num(r['wall_time_s'], '.1f')}{mark} | {link} |")
         lines.append("")
     if resumed:
         lines += ["† resumed: the wall time counts only the part after the last resume.", ""]
     lines += ["## Mean ± std over seeds", "",
-              "| mode | seeds finished | final evaluation return | wall time [s] | total wall time [s] |",
-              "|---|---|---|---|---|"]
+              f"| mode | seeds finished | final evaluation return |{' fresh episodes |' if fresh else ''} "
+              "wall time [s] | total wall time [s] |", "|---|---|---|" + ("---|" if fresh else "") + "---|---|"]
     for mode in study["modes"]:
         s = by_mode[mode]
         n = len(s["seeds"]) + len(s["failed_seeds"])
-        lines.append(f"| {mode} | {len(s['seeds'])}/{n} | {_pm(s['final_eval_return'])} | "
+        cell = f" {_pm(s['fresh_eval_return'])} |" if fresh else ""
+        lines.append(f"| {mode} | {len(s['seeds'])}/{n} | {_pm(s['final_eval_return'])} |{cell} "
                      f"{_pm(s['wall_time_s'], '.1f')} | {_num(s['wall_time_s']['total'], '.1f')} |")
     names = list(dict.fromkeys(n for s in by_mode.values() for n in s["final_design"]))
     lines += ["", "## Spread of the final designs", "",
