@@ -62,8 +62,7 @@ N_ENVS = 16
 def builtin_eval_seeds(seed: int, n_eval: int = 8) -> list[int]:
     """The episode seeds of coaegis's final evaluation in mode fixed (its only evaluation, eval_count 0),
     as the design optimiser draws them, so SB3 can be scored on exactly those episodes too."""
-    from common.cases import slot_seed
-    from services.design_optimiser.core import EVAL_STREAM
+    from common.cases import EVAL_STREAM, slot_seed
 
     return [slot_seed(seed, j, EVAL_STREAM, 0) for j in range(n_eval)]
 

@@ -6,8 +6,7 @@ import sys
 
 import numpy as np
 
-from common.cases import slot_seed
-from services.design_optimiser.core import EVAL_STREAM
+from common.cases import EVAL_STREAM, slot_seed
 from services.report.evaluate import episode_seeds, reevaluate
 
 

@@ -108,7 +108,14 @@ def get_case(name: str, episode_steps: int = 0) -> CaseSpec:
     return _REGISTRY[name](int(episode_steps))
 
 
+# The seed streams of `slot_seed`, one per use, so no two uses ever draw the same seed:
+ENV_STREAM = 0  # a slot's environment (rollout workers)
+NOISE_STREAM = 1  # a slot's action noise (rollout workers)
+EVAL_STREAM = 2  # the design optimiser's evaluation episodes
+REEVALUATION_STREAM = 3  # `coaegis evaluate`'s fresh episodes
+
+
 def slot_seed(run_seed: int, slot: int, stream: int, generation: int = 0) -> int:
-    """A 63-bit seed for one slot's stream (0: env, 1: action noise) that depends on nothing
-    but the run seed and the slot, so a slot behaves the same whichever worker steps it."""
+    """A 63-bit seed for one slot's stream (one of the *_STREAM constants above) that depends on
+    nothing but the run seed and the slot, so a slot behaves the same whichever worker steps it."""
     return int(np.random.SeedSequence([run_seed, slot, stream, generation]).generate_state(1, np.uint64)[0] >> 1)

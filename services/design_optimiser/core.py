@@ -19,12 +19,10 @@ from collections import deque
 import numpy as np
 import torch
 
-from common.cases import CaseSpec, slot_seed
+from common.cases import EVAL_STREAM, CaseSpec, slot_seed
 from common.config import RunConfig
 from common.mixture import GaussianMixture
 from common.partition import assign_slots
-
-EVAL_STREAM = 2
 
 
 class OptimiserCore:

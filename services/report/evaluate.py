@@ -21,11 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.cases import CaseSpec, get_case, slot_seed
+from common.cases import REEVALUATION_STREAM, CaseSpec, get_case, slot_seed
 from common.config import ConfigError, RunConfig, config_from_dict
 from common.ppo import Policy, PPOLearner, policy_from_state
-
-REEVALUATION_STREAM = 3  # seed streams 0-2: env, action noise (workers), evaluation (optimiser)
 
 
 class EvaluateError(ValueError):

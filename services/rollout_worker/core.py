@@ -11,11 +11,9 @@ import time
 
 import numpy as np
 
-from common.cases import CaseSpec, slot_seed
+from common.cases import ENV_STREAM, NOISE_STREAM, CaseSpec, slot_seed
 from common.config import RunConfig
 from common.ppo import Policy, policy_from_state
-
-ENV_STREAM, NOISE_STREAM = 0, 1
 
 
 class SlotGroup:
