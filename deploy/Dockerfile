@@ -37,9 +37,14 @@ RUN pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 COPY pyproject.toml README.md /src/
 COPY common /src/common
 COPY services /src/services
+# The glider's numba kernels are compiled here into their on-disk cache, so that no container
+# compiles them at start; numba only uses a cache directory its user can write to, so the
+# cache lives outside the (root-owned) environment and is handed to the service user below.
+ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN pip install /src \
+ && python -c "from common.cases.glider.kernel import compile_all; compile_all()" \
  && pip uninstall -y pip setuptools wheel \
- && find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +
+ && find /opt/venv -name '*.pyc' -delete
 
 FROM python:${PYTHON_VERSION}-slim-bookworm
 LABEL org.opencontainers.image.title="coaegis" \
@@ -51,7 +56,9 @@ RUN groupadd --system --gid 10001 coaegis \
  && useradd --system --uid 10001 --gid coaegis --home-dir /home/coaegis --create-home --shell /usr/sbin/nologin coaegis \
  && install -d -o coaegis -g coaegis -m 0755 /data \
  && install -d -o coaegis -g coaegis -m 0700 /certs
+COPY --from=build --chown=10001:10001 /opt/numba-cache /opt/numba-cache
 ENV PATH=/opt/venv/bin:$PATH \
+    NUMBA_CACHE_DIR=/opt/numba-cache \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     OMP_NUM_THREADS=1

@@ -228,9 +228,9 @@ def test_strip_loads_of_one_section_by_hand():
     assert M[0, 0] == 0.0 and M[0, 2] == 0.0
 
 
-def _glider_in_uniform_flow(design, alpha, V, p, roll_rate=0.0):
+def _glider_in_uniform_flow(design, alpha, V, p, roll_rate=0.0, compiled=True):
     """A rigid (undeformed) glider pitched nose up by alpha, moving horizontally north at V."""
-    b = ThermalGliderBatch(1, seeds=[0], params=p)
+    b = ThermalGliderBatch(1, seeds=[0], params=p, compiled=compiled)
     b.set_designs([0], [design])
     b.reset([0])
     d = b.data
@@ -244,6 +244,19 @@ def _glider_in_uniform_flow(design, alpha, V, p, roll_rate=0.0):
     return b
 
 
+def _apply_loads(b):
+    """The simulator's loads for the current kinematics in still air, from the compiled kernel
+    or the numpy reference as the batch runs them (elevons held where they are)."""
+    wind = np.zeros(b._area.size)
+    if b.compiled:
+        b._apply_loads_compiled(wind, b.delta.copy(), 0.0)
+    else:
+        b._apply_loads(wind)
+
+
+COMPILED_AND_NUMPY = pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+
+
 def _total_loads(b, about):
     """Sum of the applied forces (world) and their moment about the point `about`."""
     d = b.data
@@ -252,11 +265,12 @@ def _total_loads(b, about):
     return F, M
 
 
-def test_rigid_wing_in_uniform_flow_gives_the_strip_theory_lift_drag_and_moment():
+@COMPILED_AND_NUMPY
+def test_rigid_wing_in_uniform_flow_gives_the_strip_theory_lift_drag_and_moment(compiled):
     p = dataclasses.replace(GliderParams(), n_updrafts=0, n_sinks=0, **STRAIGHT)
     design, V, a = (0.24, 17.25), 8.0, math.radians(3.0)
-    b = _glider_in_uniform_flow(design, a, V, p)
-    b._apply_loads(np.zeros(b._area.size))
+    b = _glider_in_uniform_flow(design, a, V, p, compiled=compiled)
+    _apply_loads(b)
     L_ = b.layouts[0]
     q = 0.5 * p.rho_air * V * V
     cl = p.aerofoil.cl0 + p.aerofoil.cl_alpha * a
@@ -277,15 +291,16 @@ def test_rigid_wing_in_uniform_flow_gives_the_strip_theory_lift_drag_and_moment(
     assert -r[0] == pytest.approx(p.static_margin * L_.chord * math.cos(a), rel=1e-6)  # statically stable
 
 
-def test_applied_aerodynamic_forces_give_newtons_acceleration():
+@COMPILED_AND_NUMPY
+def test_applied_aerodynamic_forces_give_newtons_acceleration(compiled):
     # A short step: the loads also start a rotation, which changes the momentum only at O(dt^2).
     p = dataclasses.replace(GliderParams(), n_updrafts=0, n_sinks=0, gravity=0.0, dt=1e-4, **STRAIGHT)
-    b = _glider_in_uniform_flow((0.2, 10.0), math.radians(5.0), 9.0, p)
+    b = _glider_in_uniform_flow((0.2, 10.0), math.radians(5.0), 9.0, p, compiled=compiled)
     m, d = b.model, b.data
     mujoco.mj_subtreeVel(m, d)
     momentum0 = d.subtree_linvel[1] * m.body_subtreemass[1]
     mujoco.mj_step1(m, d)
-    b._apply_loads(np.zeros(b._area.size))
+    _apply_loads(b)
     F = d.xfrc_applied[:, :3].sum(axis=0)
     mujoco.mj_step2(m, d)
     mujoco.mj_forward(m, d)
@@ -295,15 +310,16 @@ def test_applied_aerodynamic_forces_give_newtons_acceleration():
     assert np.abs(F).max() > 0.1  # a real load, not a vacuous check
 
 
-def test_roll_damping_matches_strip_theory_and_grows_with_aspect_ratio():
+@COMPILED_AND_NUMPY
+def test_roll_damping_matches_strip_theory_and_grows_with_aspect_ratio(compiled):
     p = dataclasses.replace(GliderParams(), n_updrafts=0, n_sinks=0, **STRAIGHT)
     V, rate, s_ref = 8.0, 0.05, 0.2
     damping = []
     for ar in (4.0, 8.0, 16.0, 24.0):
         moments = []
         for r in (0.0, rate):
-            b = _glider_in_uniform_flow((s_ref, ar), 0.0, V, p, roll_rate=r)
-            b._apply_loads(np.zeros(b._area.size))
+            b = _glider_in_uniform_flow((s_ref, ar), 0.0, V, p, roll_rate=r, compiled=compiled)
+            _apply_loads(b)
             moments.append(_total_loads(b, b.data.qpos[0:3].copy())[1][0])
         l_p = -(moments[1] - moments[0]) / rate
         L_ = b.layouts[0]

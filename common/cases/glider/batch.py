@@ -3,9 +3,11 @@ design, thermal field, waypoints and random stream, all in one MuJoCo model.
 
 Per control step (params.control_dt) the elevon commands are held for control_substeps
 physics steps; before each physics step the strip-theory loads of every section of every
-glider are computed in one numpy pass and written to data.xfrc_applied (mj_step1 computes the
+glider are computed in one pass and written to data.xfrc_applied (mj_step1 computes the
 kinematics, the loads are applied, mj_step2 integrates). The vertical wind of the thermal
 field is sampled at every section's aerodynamic centre once per control step.
+That pass, the wind and the nose state run in compiled kernels (kernel.py) by default; the
+numpy code here (compiled=False) is their reference and the tests hold the two together.
 Coordinates: world North-West-Up, body frames forward-left-up; reported attitudes and rates
 use the flight-mechanics North-East-Down / forward-right-down convention (Beard & McLain).
 """
@@ -18,7 +20,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from common.cases.glider import mission, thermals
+from common.cases.glider import kernel, mission, thermals
 from common.cases.glider.aero import SectionLoads, flow_angles
 from common.cases.glider.layout import GliderLayout, glider_layout
 from common.cases.glider.mjcf import glider_xml
@@ -32,6 +34,8 @@ OBS_NAMES = ("airspeed", "alpha", "beta", "roll", "pitch", "p", "q", "r", "altit
              "waypoint_distance", "sin_bearing", "cos_bearing", "elevon_port", "elevon_starboard", "time_left")
 N_OBS = len(OBS_NAMES)
 _MAX_DOF_SPEED = 1.0e3  # m/s or rad/s; beyond it a glider has come apart (counted as a crash)
+NOSE_KEYS = ("north", "west", "altitude", "airspeed", "alpha", "beta", "roll", "pitch", "yaw", "p", "q", "r",
+             "climb_rate", "wind")
 
 
 def observation_bounds(params: GliderParams) -> tuple[np.ndarray, np.ndarray]:
@@ -101,14 +105,18 @@ class ThermalGliderBatch(SlotBatch):
     (mission.TERM_NAMES), `episode_terms` their sums over the running episode and, for slots
     that finished in that step, `final_episode_terms` / `final_waypoints` / `final_outcome`
     ("crash", "stall", "time") describe the finished episode.
+    compiled=False runs the numpy reference of the per-physics-step loads, the section wind and
+    the nose state instead of the compiled kernels (the same numbers to rounding, slower).
     """
 
     obs_dim = N_OBS
     act_dim = 2
     design_space: DesignSpace = GLIDER_DESIGN_SPACE
 
-    def __init__(self, n_slots: int, seeds: Sequence[int] | None = None, params: GliderParams | None = None):
+    def __init__(self, n_slots: int, seeds: Sequence[int] | None = None, params: GliderParams | None = None,
+                 compiled: bool = True):
         n = self._init_slots(n_slots, seeds)
+        self.compiled = bool(compiled)
         self.params = p = params if params is not None else GliderParams()
         self.episode_steps = p.episode_steps
         self.designs = np.full((n, 2), np.nan)
@@ -116,6 +124,7 @@ class ThermalGliderBatch(SlotBatch):
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._model_designs = np.full((n, 2), np.nan)
+        self._designs_changed = True  # since the model was built
         self._ready = np.zeros(n, dtype=bool)
         k = thermals.n_thermals(p)
         self.thermals = np.zeros((n, k, 4))
@@ -144,8 +153,12 @@ class ThermalGliderBatch(SlotBatch):
         for slot, (s, a) in zip(slots, designs):
             self.layouts[slot] = glider_layout(float(s), float(a), self.params)
         self.designs[slots] = designs
+        self._designs_changed = True
 
     def _ensure_model(self) -> None:
+        if self.model is not None and not self._designs_changed:
+            return
+        self._designs_changed = False
         if self.model is not None and np.array_equal(self._model_designs, self.designs, equal_nan=True):
             return
         p, n = self.params, self.n_slots
@@ -178,6 +191,12 @@ class ThermalGliderBatch(SlotBatch):
                                    p.rho_air, SectionPolar(p.aerofoil, arr(lambda L: L.aspect_ratio).ravel()),
                                    p.quasi_steady_pitch)
         self._loads_out = self._loads.load.reshape(3, n, ns)  # body (F_x, M_y, F_z)
+        # The compiled kernels' tables and buffers (kernel.py).
+        self._aero_table = kernel.aero_table(p.aerofoil, p.rho_air, p.quasi_steady_pitch, self._loads.polar)
+        self._sec_table = kernel.section_table(self._r_ac_x, self._r_ac_y, self._area, arr(lambda L: L.chord),
+                                               arr(lambda L: L.x_ac_local - L.x_cg_local), self._loads.polar)
+        self._wind = np.zeros((n, ns))
+        self._alpha_e = np.zeros((n, ns))
         # Views of MuJoCo's per-body arrays restricted to the wing sections, component-major
         # (k, n, 2 n_sections); they stay valid as long as self.data does.
         sec = lambda a: a[1:].reshape(n, pg, a.shape[1])[:, 1:, :]  # noqa: E731
@@ -191,6 +210,7 @@ class ThermalGliderBatch(SlotBatch):
         self._mj_force, self._mj_torque = xfrc[:3], xfrc[3:]
         self._qpos_view = d.qpos.reshape(n, self._nq)
         self._qvel_view = d.qvel.reshape(n, self._nv)
+        self._mj_qpos, self._mj_qvel = d.qpos, d.qvel
         # Work arrays of the per-physics-step kinematics (component-major, see _section_kinematics).
         N = (n, ns)
         self._R = np.empty((3, 3) + N)  # R[a, b] world from section
@@ -269,12 +289,39 @@ class ThermalGliderBatch(SlotBatch):
         np.copyto(self._mj_torque, world[:, 1])
         return alpha_e.reshape(-1)
 
+    def _apply_loads_compiled(self, wind: np.ndarray, command: np.ndarray, max_move: float) -> np.ndarray:
+        """The compiled _apply_loads, after moving the elevons (self.delta) towards command (n, 2)
+        rad by at most max_move rad. Returns alpha_e (n, 2 n_sections) rad (overwritten by the
+        next call). The kinematics are read from the last mj_step1 / mj_forward."""
+        d = self.data
+        kernel.apply_section_loads(d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied, self.params.n_sections,
+                                   self._sec_table, self._aero_table, command, max_move, self.delta,
+                                   wind.reshape(self._wind.shape), self._alpha_e)
+        return self._alpha_e
+
+    def _section_wind_compiled(self) -> np.ndarray:
+        """_section_wind at the current kinematics, compiled; (n, 2 n_sections) m/s (overwritten
+        by the next call)."""
+        d = self.data
+        kernel.section_wind(d.xmat, d.xpos, self.params.n_sections, self._sec_table, self.thermals,
+                            self.params.field_size, self._wind)
+        return self._wind
+
     def _section_wind(self, p_ac: np.ndarray) -> np.ndarray:
         """Vertical wind (n, 2 n_sections), m/s, at the aerodynamic centres p_ac (3, n, 2 n_sections)."""
         return thermals.vertical_wind(p_ac[0], p_ac[1], self.thermals, self.params.field_size)
 
     def nose_state(self):
-        """Flight state at the nose of every glider: a dict of (n,) arrays (SI, NED angles)."""
+        """Flight state at the nose of every glider: a dict of (n,) arrays (SI, NED angles) with
+        the keys of NOSE_KEYS."""
+        if self.compiled:
+            out = np.empty((len(NOSE_KEYS), self.n_slots))
+            kernel.nose_state(self._qpos(), self._qvel(), self.thermals, self.params.field_size, out)
+            return dict(zip(NOSE_KEYS, out))
+        return self._nose_state_reference()
+
+    def _nose_state_reference(self):
+        """nose_state in numpy."""
         qpos, qvel = self._qpos(), self._qvel()
         pos, quat = qpos[:, 0:3], qpos[:, 3:7]
         R = quat_to_rotation(quat / np.linalg.norm(quat, axis=1, keepdims=True))
@@ -365,38 +412,62 @@ class ThermalGliderBatch(SlotBatch):
         if not np.all(np.isfinite(a)):
             raise ValueError("actions must be finite")
         self._ensure_model()
+        alpha_e, broken = self._advance(np.clip(a, -1.0, 1.0) * self.params.elevon_max)
+        self.broken_count += int(broken.sum())
+        self.t += 1
+        return self._finish_step(alpha_e.reshape(self.n_slots, -1).mean(axis=1), broken)
+
+    def _advance(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The physics of one control step: control_substeps physics steps with the aerodynamic
+        loads, the elevons moving towards command (n, 2) rad. Returns the sections' effective
+        angles after the last one ((n, 2 n_sections) rad, a view overwritten by the next call)
+        and which gliders were parked as broken ((n,) bool)."""
         p, m, d = self.params, self.model, self.data
-        command = np.clip(a, -1.0, 1.0) * p.elevon_max
         max_move = p.elevon_rate * p.dt
         warnings_before = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         broken = np.zeros(self.n_slots, dtype=bool)
         wind = None
-        delta, move, qvel = self.delta, self._move, self._qvel()
-        for _ in range(p.control_substeps):
-            mujoco.mj_step1(m, d)
-            p_ac = self._section_kinematics()
-            if wind is None:
-                wind = self._section_wind(p_ac)
-            np.subtract(command, delta, out=move)  # rate limit
-            np.maximum(move, -max_move, out=move)
-            np.minimum(move, max_move, out=move)
-            delta += move
-            alpha_e = self._apply_loads(wind, have_kinematics=True)
-            mujoco.mj_step2(m, d)
-            # A glider that comes apart (a folding wing, a violent tumble) is parked before its
-            # numbers can grow to where MuJoCo would reset the whole batch; it ends as a crash.
-            if not (qvel.max() <= _MAX_DOF_SPEED and qvel.min() >= -_MAX_DOF_SPEED):  # (or a NaN)
-                bad = ~(np.abs(qvel) <= _MAX_DOF_SPEED).all(axis=1)
-                rows = np.flatnonzero(bad)
-                broken[rows] = True
-                qvel[rows] = 0.0
-                self._qpos()[rows, 7:] = self._spring_ref
+        delta, move, qvel_flat = self.delta, self._move, self._mj_qvel
+        if self.compiled:  # the same loop as below with the kernels, its names bound once
+            xmat, xpos, cvel, com, xfrc = d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied
+            ns, sec, aero, wind, alpha_e = p.n_sections, self._sec_table, self._aero_table, self._wind, self._alpha_e
+            step1, step2, loads, within = mujoco.mj_step1, mujoco.mj_step2, kernel.apply_section_loads, kernel.within
+            for k in range(p.control_substeps):
+                step1(m, d)
+                if k == 0:
+                    kernel.section_wind(xmat, xpos, ns, sec, self.thermals, p.field_size, wind)
+                loads(xmat, xpos, cvel, com, xfrc, ns, sec, aero, command, max_move, delta, wind, alpha_e)
+                step2(m, d)
+                if not within(qvel_flat, _MAX_DOF_SPEED):
+                    self._park_broken(broken)
+        else:
+            for _ in range(p.control_substeps):
+                mujoco.mj_step1(m, d)
+                p_ac = self._section_kinematics()
+                if wind is None:
+                    wind = self._section_wind(p_ac)
+                np.subtract(command, delta, out=move)  # rate limit
+                np.maximum(move, -max_move, out=move)
+                np.minimum(move, max_move, out=move)
+                delta += move
+                alpha_e = self._apply_loads(wind, have_kinematics=True)
+                mujoco.mj_step2(m, d)
+                if not kernel.within(qvel_flat, _MAX_DOF_SPEED):
+                    self._park_broken(broken)
         if int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) != warnings_before:
             raise RuntimeError("MuJoCo found the simulation unstable and reset the whole batch; "
                                "reduce GliderParams.dt or mode_hz_max")
-        self.broken_count += int(broken.sum())
-        self.t += 1
-        return self._finish_step(alpha_e.reshape(self.n_slots, -1).mean(axis=1), broken)
+        return alpha_e, broken
+
+    def _park_broken(self, broken: np.ndarray) -> None:
+        """Park the gliders with a joint speed beyond _MAX_DOF_SPEED (or a NaN) and mark them in
+        broken (n,). A glider that comes apart (a folding wing, a violent tumble) is stopped
+        before its numbers grow to where MuJoCo would reset the whole batch; it ends as a crash."""
+        qvel = self._qvel()
+        rows = np.flatnonzero(~(np.abs(qvel) <= _MAX_DOF_SPEED).all(axis=1))
+        broken[rows] = True
+        qvel[rows] = 0.0
+        self._qpos()[rows, 7:] = self._spring_ref
 
     def _finish_step(self, mean_alpha_e: np.ndarray, broken: np.ndarray):
         p = self.params
@@ -408,8 +479,9 @@ class ThermalGliderBatch(SlotBatch):
         stalled_now = (mean_alpha_e > p.aerofoil.alpha_stall) | (mean_alpha_e < p.aerofoil.alpha_stall_neg)
         self.stall_timer = np.where(stalled_now, self.stall_timer + p.control_dt, 0.0)
         stall = self.stall_timer >= p.stall_time - 1e-9
-        finite = np.isfinite(self._qpos()).all(axis=1) & np.isfinite(self._qvel()).all(axis=1)
-        broken = broken | ~finite | (s["airspeed"] > p.max_airspeed)
+        if not (kernel.within(self._mj_qpos, math.inf) and kernel.within(self._mj_qvel, math.inf)):
+            broken = broken | ~(np.isfinite(self._qpos()).all(axis=1) & np.isfinite(self._qvel()).all(axis=1))
+        broken = broken | (s["airspeed"] > p.max_airspeed)
         crash = (s["altitude"] <= 0.0) | broken
         stall &= ~crash
         failed = crash | stall
@@ -417,7 +489,8 @@ class ThermalGliderBatch(SlotBatch):
                                      beta=s["beta"], heading_error=rel, q=s["q"], thermal=s["wind"],
                                      climb_rate=s["climb_rate"], closure=closure)
         weighted = terms * self._weights[:, None]
-        weighted[~np.isfinite(weighted)] = 0.0
+        if not np.isfinite(weighted).all():
+            weighted[~np.isfinite(weighted)] = 0.0
         rewards = np.zeros(self.n_slots)
         for row in weighted:  # term by term, so a slot's sum never depends on the batch size
             rewards += row
