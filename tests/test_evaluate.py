@@ -56,3 +56,16 @@ def test_evaluate_refuses_what_it_cannot_evaluate(short_run, tmp_path):
     (unfinished / "config.toml").write_text((run_dir / "config.toml").read_text())
     result = evaluate(str(unfinished))
     assert result.returncode == 2 and "no checkpoints/learner.pt" in result.stderr
+
+
+def test_evaluate_checks_every_directory_before_flying_any(short_run, tmp_path):
+    run_dir, _ = short_run
+    missing, empty = tmp_path / "missing", tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "out.json"
+    result = evaluate(str(run_dir), str(missing), str(empty), "--episodes", "4", "--json", str(out))
+    assert result.returncode == 2
+    assert f"{missing}: not a finished run" in result.stderr and f"{empty}: not a finished run" in result.stderr
+    assert "2 of 3 run directories cannot be evaluated; nothing was flown" in result.stderr
+    flown = [line for line in result.stderr.splitlines() if line.startswith("evaluated ")]
+    assert flown == [] and not out.exists()  # the good run, first in line, was not flown

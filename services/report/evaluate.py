@@ -53,11 +53,9 @@ def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
     return np.array([slot_seed(seed, j, REEVALUATION_STREAM) for j in range(episodes)], np.uint64)
 
 
-def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None) -> dict:
-    """Fly the finished run's best design on `episodes` fresh episodes (or on the episodes of
-    `seeds`, if given); returns the returns and their statistics."""
-    from services.rollout_worker.core import evaluate_designs
-
+def prepare(run_dir: str | Path) -> tuple[dict, RunConfig, CaseSpec, Policy, np.ndarray]:
+    """Everything reevaluate needs from a finished run: (summary, config, case, final policy,
+    best design as a vector); raises EvaluateError naming the directory and what is missing."""
     run_dir = Path(run_dir)
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
@@ -69,14 +67,26 @@ def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np
         design = case.design_space.from_mapping(best)
     except (KeyError, ValueError) as exc:
         raise EvaluateError(f"{run_dir}: best_design does not fit the {config.case} design space ({exc})") from None
+    return summary, config, case, policy, design
+
+
+def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None,
+               prepared: tuple | None = None) -> dict:
+    """Fly the finished run's best design on `episodes` fresh episodes (or on the episodes of
+    `seeds`, if given); returns the returns and their statistics. `prepared`: prepare(run_dir)'s
+    result, if already made."""
+    from services.rollout_worker.core import evaluate_designs
+
+    run_dir = Path(run_dir)
+    summary, config, case, policy, design = prepared if prepared is not None else prepare(run_dir)
     seeds = episode_seeds(episodes, seed) if seeds is None else np.asarray(seeds, np.uint64)
     episodes = len(seeds)
     returns, lengths = evaluate_designs(case, policy, np.repeat(design[None], episodes, axis=0), seeds)
     std = float(returns.std(ddof=1)) if episodes > 1 else math.nan
     return {"run": summary.get("run", run_dir.name), "path": str(run_dir), "case": config.case, "mode": config.mode,
-            "seed": config.seed, "design": dict(best), "optimiser_return": summary.get("best_eval_return"),
-            "episodes": episodes, "mean": float(returns.mean()), "std": std, "sem": std / math.sqrt(episodes),
-            "mean_length": float(lengths.mean()), "returns": returns.tolist()}
+            "seed": config.seed, "design": dict(summary["best_design"]), "optimiser_return":
+            summary.get("best_eval_return"), "episodes": episodes, "mean": float(returns.mean()), "std": std,
+            "sem": std / math.sqrt(episodes), "mean_length": float(lengths.mean()), "returns": returns.tolist()}
 
 
 def _design_text(design: dict) -> str:
@@ -114,12 +124,20 @@ def main(argv: list[str] | None = None) -> None:
     if args.episodes < 2:
         p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
     torch.set_num_threads(1)
-    results = []
+    # Every directory is checked before any is flown, so one bad directory costs no flying time
+    # and the message lists all of them.
+    prepared, errors = [], []
     for run in args.runs:
         try:
-            results.append(reevaluate(run, args.episodes, args.seed))
+            prepared.append(prepare(run))
         except EvaluateError as exc:
-            p.exit(2, f"error: {exc}\n")
+            errors.append(str(exc))
+    if errors:
+        p.exit(2, "".join(f"error: {e}\n" for e in errors) + f"{len(errors)} of {len(args.runs)} run "
+               "directories cannot be evaluated; nothing was flown\n")
+    results = []
+    for run, ready in zip(args.runs, prepared):
+        results.append(reevaluate(run, args.episodes, args.seed, prepared=ready))
         print(f"evaluated {results[-1]['run']}: {results[-1]['mean']:,.1f}", file=sys.stderr)
     print(table(results))
     if args.json:
