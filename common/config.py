@@ -67,6 +67,9 @@ class RunConfig:
     """How long a service waits on a live peer that makes no progress (a round, a query) before failing."""
     peer_wait_s: float = 600.0
     """How long the learner waits for a lost optimiser, or for any worker, to come (back) before failing."""
+    case_params: dict = field(default_factory=dict)
+    """Overrides of the case's own parameters (SMDParams, PPFParams, GliderParams fields of
+    bool, int or float type), e.g. {"terminal_penalty": True} for ppf; {}: the case as built."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
@@ -91,6 +94,14 @@ class RunConfig:
         need(0 < self.init_std_fraction <= 1, "init_std_fraction", "must be in (0, 1]")
         need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
         need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
+        if not isinstance(self.case_params, dict):
+            raise ConfigError(f"case_params: expected a table, got {self.case_params!r}")
+        from common.cases import check_case_params  # (cases do not import the config)
+
+        try:
+            check_case_params(self.case, self.case_params)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
     # --- derived schedule quantities ----------------------------------------------------
     @property
@@ -137,7 +148,8 @@ class RunConfig:
                 f"design optimiser; raise n_step or n_inner, or set episode_steps <= {epoch}")
 
     def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "ppo"}
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("ppo", "case_params")}
+        d["case_params"] = dict(self.case_params)
         d["ppo"] = self.ppo.to_dict()
         return d
 
@@ -194,11 +206,13 @@ def _apply(target_fields: dict[str, str], section: str, values: dict) -> dict:
 
 
 def build_config(case: str = "smd", file: str | Path | None = None, overrides: dict | None = None) -> RunConfig:
-    """Preset for `case`, then the TOML file, then `overrides` (flat; 'ppo.x' keys for PPO fields)."""
-    run_fields = {f.name: _type_name(f.type) for f in fields(RunConfig) if f.name != "ppo"}
+    """Preset for `case`, then the TOML file, then `overrides` (flat; 'ppo.x' keys for PPO fields,
+    'case_params.x' for the case's own parameters)."""
+    run_fields = {f.name: _type_name(f.type) for f in fields(RunConfig) if f.name not in ("ppo", "case_params")}
     ppo_fields = {f.name: _type_name(f.type) for f in fields(PPOConfig)}
     top: dict[str, Any] = {}
     ppo: dict[str, Any] = {}
+    case_params: dict[str, Any] = {}
     if file is not None:
         try:
             data = tomllib.loads(Path(file).read_text())
@@ -207,11 +221,17 @@ def build_config(case: str = "smd", file: str | Path | None = None, overrides: d
         ppo_table = data.pop("ppo", {})
         if not isinstance(ppo_table, dict):
             raise ConfigError("ppo: expected a table")
+        params_table = data.pop("case_params", {})
+        if not isinstance(params_table, dict):
+            raise ConfigError("case_params: expected a table")
         top.update(_apply(run_fields, "", data))
         ppo.update(_apply(ppo_fields, "ppo.", ppo_table))
+        case_params.update(params_table)
     for key, value in (overrides or {}).items():
         if key.startswith("ppo."):
             ppo.update(_apply(ppo_fields, "ppo.", {key[4:]: value}))
+        elif key.startswith("case_params."):
+            case_params[key[len("case_params."):]] = value  # checked against the case below
         else:
             top.update(_apply(run_fields, "", {key: value}))
     case = top.get("case", case)
@@ -222,14 +242,18 @@ def build_config(case: str = "smd", file: str | Path | None = None, overrides: d
         ppo_config = PPOConfig(**ppo)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return RunConfig(**merged, ppo=ppo_config)
+    return RunConfig(**merged, case_params=case_params, ppo=ppo_config)
 
 
 def config_from_dict(d: dict) -> RunConfig:
     """Inverse of RunConfig.to_dict (used for resolved configs in run directories)."""
     d = dict(d)
     ppo = d.pop("ppo", {})
-    overrides = {**d, **{f"ppo.{k}": v for k, v in ppo.items() if v is not None}}
+    case_params = d.pop("case_params", {})
+    if not isinstance(case_params, dict):
+        raise ConfigError("case_params: expected a table")
+    overrides = {**d, **{f"ppo.{k}": v for k, v in ppo.items() if v is not None},
+                 **{f"case_params.{k}": v for k, v in case_params.items()}}
     return build_config(d.get("case", "smd"), overrides=overrides)
 
 
@@ -248,7 +272,9 @@ def _toml_value(v: Any) -> str:
 def to_toml(config: RunConfig) -> str:
     d = config.to_dict()
     ppo = d.pop("ppo")
+    case_params = d.pop("case_params")
     lines = [f"{k} = {_toml_value(v)}" for k, v in d.items()]
+    lines += ["", "[case_params]"] + [f"{k} = {_toml_value(v)}" for k, v in case_params.items()]
     lines += ["", "[ppo]"] + [f"{k} = {_toml_value(v)}" for k, v in ppo.items() if v is not None]
     return "\n".join(lines) + "\n"
 

@@ -72,7 +72,7 @@ def cmd_run(argv: list[str]) -> int:
             raise ConfigError(f"--workers: must be >= 1 (got {args.workers})")
         from common.cases import get_case
 
-        case = get_case(config.case, config.episode_steps)
+        case = get_case(config.case, config.episode_steps, config.case_params)
         config.check_episode_limit(case.episode_steps)
         if config.mode == "fixed":
             case.parse_design(config.design)

@@ -69,3 +69,18 @@ def test_evaluate_checks_every_directory_before_flying_any(short_run, tmp_path):
     assert "2 of 3 run directories cannot be evaluated; nothing was flown" in result.stderr
     flown = [line for line in result.stderr.splitlines() if line.startswith("evaluated ")]
     assert flown == [] and not out.exists()  # the good run, first in line, was not flown
+
+
+def test_evaluate_flies_under_changed_case_parameters_and_names_a_bad_one(short_run, tmp_path):
+    run_dir, _ = short_run
+    own, weak = tmp_path / "own.json", tmp_path / "weak.json"
+    assert evaluate(str(run_dir), "--episodes", "4", "--json", str(own)).returncode == 0
+    result = evaluate(str(run_dir), "--episodes", "4", "--json", str(weak), "--case-param", "f_max=0.05")
+    assert result.returncode == 0, result.stderr
+    assert "Flown with case parameters {'f_max': 0.05}" in result.stdout
+    (a,), (b,) = json.loads(own.read_text()), json.loads(weak.read_text())
+    assert a["case_params"] == {} and b["case_params"] == {"f_max": 0.05}
+    assert b["mean"] != a["mean"]  # a weaker actuator flies the same episodes differently
+    result = evaluate(str(run_dir), "--episodes", "4", "--case-param", "f_maks=1.0")
+    assert result.returncode == 2 and "case_params.f_maks: not a settable field of SMDParams" in result.stderr
+    assert "nothing was flown" in result.stderr

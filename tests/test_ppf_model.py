@@ -1,5 +1,6 @@
 """Pitch-plunge-flap case: aerodynamic and structural matrices, zero-order hold, batched simulator."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -468,3 +469,37 @@ def test_design_space_bounds():
     assert PPF_DESIGN_SPACE.contains(OPTIMUM)
     # The main-wing cg can sit ahead of or behind the flexural axis.
     assert PPF_DESIGN_SPACE.lower[0] < P.elastic_axis < PPF_DESIGN_SPACE.upper[0]
+
+
+def test_terminal_penalty_charges_the_remaining_steps_and_only_on_termination():
+    def run(params):
+        b = PitchPlungeFlapBatch(1, seeds=[0], params=params)
+        b.set_designs(np.array([0]), np.array([[0.4, 50.0, 30.0]]))  # diverges at 37 m/s
+        b.set_airspeeds(np.array([0]), 60.0)
+        b.reset(np.array([0]))
+        rewards = []
+        for _ in range(200):
+            _, r, term, _, _ = b.step(np.zeros((1, 1)))
+            rewards.append(r[0])
+            if term[0]:
+                return np.array(rewards)
+
+    paper, penalised = run(P), run(dataclasses.replace(P, terminal_penalty=True))
+    n = len(paper)
+    assert n == len(penalised) and n < 100  # the same trajectory; only the last reward differs
+    np.testing.assert_array_equal(penalised[:-1], paper[:-1])
+    per_step = min(paper[-1], P.reward_offset - P.h_ref_max)
+    assert penalised[-1] == pytest.approx(paper[-1] + (P.episode_steps - n) * per_step, rel=1e-12)
+    assert penalised.sum() < -0.5 * (P.episode_steps - n)  # ending early now costs more than it saves
+    # a stable design's episode runs to truncation and is never charged
+    b = PitchPlungeFlapBatch(1, seeds=[0], params=dataclasses.replace(P, terminal_penalty=True, episode_steps=64))
+    ref = PitchPlungeFlapBatch(1, seeds=[0], params=dataclasses.replace(P, episode_steps=64))
+    for sim in (b, ref):
+        sim.set_designs(np.array([0]), OPTIMUM[None])
+        sim.set_airspeeds(np.array([0]), 40.0)
+        sim.reset(np.array([0]))
+    for _ in range(64):
+        got, want = b.step(np.zeros((1, 1))), ref.step(np.zeros((1, 1)))
+        assert not got[2][0]
+        np.testing.assert_array_equal(got[1], want[1])
+    assert got[3][0]  # truncated

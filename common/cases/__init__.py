@@ -54,10 +54,37 @@ class CaseSpec:
             raise
 
 
-def _smd(episode_steps: int) -> CaseSpec:
+def with_overrides(params, overrides: Mapping | None):
+    """A copy of the case parameters `params` (a dataclass) with `overrides` {field: value};
+    only bool, int and float fields can be overridden. Raises ValueError naming the field
+    (as case_params.<field>) for an unknown field, a wrong type or a value the class refuses."""
+    if not overrides:
+        return params
+    kinds = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__) for f in dataclasses.fields(params)}
+    settable = sorted(k for k, t in kinds.items() if t in ("bool", "int", "float"))
+    changes = {}
+    for key, value in overrides.items():
+        label = f"case_params.{key}"
+        if key not in settable:
+            raise ValueError(f"{label}: not a settable field of {type(params).__name__} "
+                             f"(allowed: {', '.join(settable)})")
+        kind = kinds[key]
+        if kind == "bool" and not isinstance(value, bool) or kind == "int" and (
+                not isinstance(value, int) or isinstance(value, bool)) or kind == "float" and (
+                not isinstance(value, (int, float)) or isinstance(value, bool)):
+            raise ValueError(f"{label}: expected {kind}, got {type(value).__name__} {value!r}")
+        changes[key] = float(value) if kind == "float" else value
+    try:
+        return dataclasses.replace(params, **changes)
+    except ValueError as exc:
+        raise ValueError(f"case_params: {exc}") from None
+
+
+def _smd(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
     from common.cases import smd
 
     params = smd.SMDParams(**({"episode_steps": episode_steps} if episode_steps else {}))
+    params = with_overrides(params, overrides)
     batch = smd.SpringMassDamperBatch
     return CaseSpec(
         name="smd", title="spring-mass-damper", design_space=smd.SMD_DESIGN_SPACE,
@@ -66,10 +93,11 @@ def _smd(episode_steps: int) -> CaseSpec:
     )
 
 
-def _ppf(episode_steps: int) -> CaseSpec:
+def _ppf(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
     from common.cases import ppf
 
     params = ppf.PPFParams(**({"episode_steps": episode_steps} if episode_steps else {}))
+    params = with_overrides(params, overrides)
     batch = ppf.PitchPlungeFlapBatch
     return CaseSpec(
         name="ppf", title="pitch-plunge-flap aerofoil", design_space=ppf.PPF_DESIGN_SPACE,
@@ -78,10 +106,10 @@ def _ppf(episode_steps: int) -> CaseSpec:
     )
 
 
-def _glider(episode_steps: int) -> CaseSpec:
+def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
     from common.cases import glider
 
-    params = glider.GliderParams()
+    params = with_overrides(glider.GliderParams(), overrides)
     if episode_steps:  # the mission time limit, in control steps
         params = dataclasses.replace(params, mission_time=episode_steps * params.control_dt)
     batch = glider.ThermalGliderBatch
@@ -92,20 +120,27 @@ def _glider(episode_steps: int) -> CaseSpec:
     )
 
 
-_REGISTRY: dict[str, Callable[[int], CaseSpec]] = {"smd": _smd, "ppf": _ppf, "glider": _glider}
+_REGISTRY: dict[str, Callable[[int, Mapping | None], CaseSpec]] = {"smd": _smd, "ppf": _ppf, "glider": _glider}
 
 
 def available_cases() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_case(name: str, episode_steps: int = 0) -> CaseSpec:
-    """The case `name`; episode_steps > 0 replaces its episode time limit (control steps)."""
+def get_case(name: str, episode_steps: int = 0, params: Mapping | None = None) -> CaseSpec:
+    """The case `name`; episode_steps > 0 replaces its episode time limit (control steps) and
+    `params` overrides fields of its parameters (see with_overrides)."""
     if name not in _REGISTRY:
         raise ValueError(f"case {name!r} is not implemented yet (available: {', '.join(available_cases())})")
     if int(episode_steps) != episode_steps or episode_steps < 0:
         raise ValueError(f"episode_steps must be a non-negative int, got {episode_steps!r}")
-    return _REGISTRY[name](int(episode_steps))
+    return _REGISTRY[name](int(episode_steps), params)
+
+
+def check_case_params(name: str, params: Mapping | None) -> None:
+    """Raise ValueError naming the field if `params` cannot override case `name`'s parameters."""
+    if params and name in _REGISTRY:
+        get_case(name, 0, params)
 
 
 # The seed streams of `slot_seed`, one per use, so no two uses ever draw the same seed:

@@ -33,7 +33,7 @@ log = logging.getLogger("coaegis.optimiser")
 class OptimiserService:
     def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
-        self.case = get_case(config.case, config.episode_steps)
+        self.case = get_case(config.case, config.episode_steps, config.case_params)
         self.core = OptimiserCore(config, self.case)
         self.checkpoints = self.run_dir / "checkpoints"
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("optimiser", args.log_level)
     config = load_config(args)
     try:
-        config.check_episode_limit(get_case(config.case, config.episode_steps).episode_steps)
+        config.check_episode_limit(get_case(config.case, config.episode_steps, config.case_params).episode_steps)
     except ConfigError as exc:
         sys.exit(f"error: {exc}")
     torch.set_num_threads(1)

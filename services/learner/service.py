@@ -36,7 +36,7 @@ class LearnerService:
     def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, min_workers: int, startup_timeout: float,
                  resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
-        self.case = get_case(config.case, config.episode_steps)
+        self.case = get_case(config.case, config.episode_steps, config.case_params)
         self.core = LearnerCore(config, self.case)
         self.checkpoint_path = self.run_dir / "checkpoints" / "learner.pt"
         self.resumed = resume

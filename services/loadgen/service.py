@@ -43,7 +43,7 @@ class LoadGenerator:
         import zenoh
 
         self.keys = Keys(run_id)
-        case = get_case(config.case, config.episode_steps)
+        case = get_case(config.case, config.episode_steps, config.case_params)
         ids = [check_chunk(f"{prefix}-{i:04d}", "worker id") for i in range(count)]
         self.workers = [SyntheticWorker(w, config, case, seed=config.seed * 100_003 + i) for i, w in enumerate(ids)]
         self.inbox: queue.Queue = queue.Queue(maxsize=inbox_size)

@@ -6,12 +6,14 @@ that chose it. In mode=uniform that is the maximum over N_design LHS designs, so
 biased upwards (the winner's curse); gmm scores its few live components and fixed its one
 design. Flying every run's chosen design on the same fresh episodes (common random numbers:
 the episode seeds depend only on `--seed` and the episode's index) gives numbers that compare
-across modes and seeds.
+across modes and seeds. `--case-param FIELD=VALUE` flies them under changed case parameters,
+e.g. runs trained with the ppf terminal penalty scored on the paper's reward.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -30,15 +32,21 @@ class EvaluateError(ValueError):
     """A run directory that cannot be re-evaluated; the message names the directory and why."""
 
 
-def load_final_policy(run_dir: str | Path) -> tuple[RunConfig, CaseSpec, Policy]:
+def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> tuple[RunConfig, CaseSpec, Policy]:
     """The run's config, case and final policy (deterministic mean action), from
-    config.toml and checkpoints/learner.pt (written at the end of every run)."""
+    config.toml and checkpoints/learner.pt (written at the end of every run). `case_params`
+    replace fields of the run's own case parameters (config.case_params) for the case built."""
     run_dir = Path(run_dir)
     try:
         config = config_from_dict(tomllib.loads((run_dir / "config.toml").read_text()))
     except (OSError, tomllib.TOMLDecodeError, ConfigError) as exc:
         raise EvaluateError(f"{run_dir}: no readable config.toml ({exc})") from None
-    case = get_case(config.case, config.episode_steps)
+    if case_params:
+        try:
+            config = dataclasses.replace(config, case_params={**config.case_params, **case_params})
+        except ConfigError as exc:
+            raise EvaluateError(f"{run_dir}: --case-param: {exc}") from None
+    case = get_case(config.case, config.episode_steps, config.case_params)
     checkpoint = run_dir / "checkpoints" / "learner.pt"
     if not checkpoint.exists():
         raise EvaluateError(f"{run_dir}: no checkpoints/learner.pt (the run has not checkpointed)")
@@ -53,16 +61,18 @@ def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
     return np.array([slot_seed(seed, j, REEVALUATION_STREAM) for j in range(episodes)], np.uint64)
 
 
-def prepare(run_dir: str | Path) -> tuple[dict, RunConfig, CaseSpec, Policy, np.ndarray]:
+def prepare(run_dir: str | Path, case_params: dict | None = None) -> tuple[dict, RunConfig, CaseSpec, Policy,
+                                                                           np.ndarray]:
     """Everything reevaluate needs from a finished run: (summary, config, case, final policy,
-    best design as a vector); raises EvaluateError naming the directory and what is missing."""
+    best design as a vector); raises EvaluateError naming the directory and what is missing.
+    case_params: see load_final_policy."""
     run_dir = Path(run_dir)
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
         best = summary["best_design"]
     except (OSError, ValueError, KeyError) as exc:
         raise EvaluateError(f"{run_dir}: not a finished run (summary.json with best_design: {exc})") from None
-    config, case, policy = load_final_policy(run_dir)
+    config, case, policy = load_final_policy(run_dir, case_params)
     try:
         design = case.design_space.from_mapping(best)
     except (KeyError, ValueError) as exc:
@@ -84,9 +94,10 @@ def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np
     returns, lengths = evaluate_designs(case, policy, np.repeat(design[None], episodes, axis=0), seeds)
     std = float(returns.std(ddof=1)) if episodes > 1 else math.nan
     return {"run": summary.get("run", run_dir.name), "path": str(run_dir), "case": config.case, "mode": config.mode,
-            "seed": config.seed, "design": dict(summary["best_design"]), "optimiser_return":
-            summary.get("best_eval_return"), "episodes": episodes, "mean": float(returns.mean()), "std": std,
-            "sem": std / math.sqrt(episodes), "mean_length": float(lengths.mean()), "returns": returns.tolist()}
+            "seed": config.seed, "case_params": dict(config.case_params), "design": dict(summary["best_design"]),
+            "optimiser_return": summary.get("best_eval_return"), "episodes": episodes, "mean": float(returns.mean()),
+            "std": std, "sem": std / math.sqrt(episodes), "mean_length": float(lengths.mean()),
+            "returns": returns.tolist()}
 
 
 def _design_text(design: dict) -> str:
@@ -120,16 +131,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=64, help="fresh episodes per run (default 64)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episode set, shared by every run (default 0)")
     p.add_argument("--json", metavar="FILE", help="also write every return to FILE")
+    p.add_argument("--case-param", action="append", default=[], metavar="FIELD=VALUE",
+                   help="fly under this case parameter instead of the run's own (as --set case_params.FIELD)")
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
+    from services.cli import parse_set
+
+    try:
+        case_params = parse_set(args.case_param)
+    except ConfigError as exc:
+        p.exit(2, f"error: --case-param: {exc}\n")
     torch.set_num_threads(1)
     # Every directory is checked before any is flown, so one bad directory costs no flying time
     # and the message lists all of them.
     prepared, errors = [], []
     for run in args.runs:
         try:
-            prepared.append(prepare(run))
+            prepared.append(prepare(run, case_params))
         except EvaluateError as exc:
             errors.append(str(exc))
     if errors:
@@ -139,6 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     for run, ready in zip(args.runs, prepared):
         results.append(reevaluate(run, args.episodes, args.seed, prepared=ready))
         print(f"evaluated {results[-1]['run']}: {results[-1]['mean']:,.1f}", file=sys.stderr)
+    if case_params:
+        print(f"Flown with case parameters {case_params} in place of the runs' own.\n")
     print(table(results))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -34,7 +34,7 @@ LEARNER_GRACE_S = 3.0
 class WorkerService:
     def __init__(self, config: RunConfig, bus: Bus, worker_id: str):
         self.bus, self.worker_id = bus, worker_id
-        self.core = WorkerCore(worker_id, config, get_case(config.case, config.episode_steps))
+        self.core = WorkerCore(worker_id, config, get_case(config.case, config.episode_steps, config.case_params))
         self.pending_round: dict | None = None
         self.pending_eval: dict | None = None
         self.learner_seen = False

@@ -284,6 +284,10 @@ class PitchPlungeFlapBatch(SlotBatch):
         np.less_equal(self._abs3, self._limits, out=self._inside3)  # NaN counts as outside
         inside = np.logical_and.reduce(self._inside3, axis=0, out=self._inside)
         terminated = ~inside
+        if p.terminal_penalty and np.count_nonzero(terminated):
+            rows = np.flatnonzero(terminated)
+            per_step = np.minimum(rewards[rows], p.reward_offset - p.h_ref_max)
+            rewards[rows] += (T - self.t[rows]) * per_step  # the remaining steps of each episode
         if self._t_max >= T:
             truncated = (self.t >= T) & inside
             done = terminated | truncated

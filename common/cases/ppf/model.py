@@ -69,6 +69,10 @@ class PPFParams:
       u_min/max       airspeed of an episode drawn from U(u_min, u_max), m/s
       beta_dot_weight lambda of the flap-rate penalty, s^2/rad^2 (per step)
       reward_offset   constant added to every step's reward
+      terminal_penalty  False: the paper's reward. True (a coaegis option): a terminated episode's
+                      last reward also charges each of its remaining steps at that step's own
+                      reward or at reward_offset - h_ref_max (a step 1 m off the reference),
+                      whichever is lower, so ending early never pays (docs/cases.md)
       angle_limit     |alpha| or |beta| above this terminates, rad; |h| > 2 h_ref_max terminates too
       init_noise      initial y and y' drawn from U(-init_noise, init_noise) (m, rad, m/s, rad/s)
       obs_rate_bounds observation bounds (and clip) of [h', alpha', beta'], m/s and rad/s
@@ -100,6 +104,7 @@ class PPFParams:
     u_max: float = 80.0
     beta_dot_weight: float = 0.01
     reward_offset: float = 0.5
+    terminal_penalty: bool = False
     angle_limit: float = math.pi / 4
     init_noise: float = 0.01
     obs_rate_bounds: tuple[float, float, float] = (50.0, 500.0, 500.0)

@@ -1,0 +1,43 @@
+"""Run configuration: the case's own parameters (case_params) from TOML and --set, checked
+against the case and carried through the resolved config.toml of a run."""
+
+import pytest
+
+from common.cases import get_case
+from common.config import ConfigError, build_config, config_from_dict, to_toml
+
+
+def test_case_params_reach_the_case_and_survive_the_run_directorys_config(tmp_path):
+    (tmp_path / "ppf.toml").write_text('case = "ppf"\n[case_params]\nterminal_penalty = true\n')
+    config = build_config("ppf", file=tmp_path / "ppf.toml", overrides={"case_params.beta_dot_weight": 0})
+    assert config.case_params == {"terminal_penalty": True, "beta_dot_weight": 0}
+    case = get_case(config.case, config.episode_steps, config.case_params)
+    batch = case.make_batch(1, [0])
+    assert batch.params.terminal_penalty is True and batch.params.beta_dot_weight == 0.0
+    # the resolved config.toml of a run reads back to the same config, parameters included
+    import tomllib
+
+    again = config_from_dict(tomllib.loads(to_toml(config)))
+    assert again == config
+    assert build_config("ppf").case_params == {}  # the paper's case by default
+    assert get_case("ppf").make_batch(1, [0]).params.terminal_penalty is False
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"case_params.terminal_penatly": True}, "case_params.terminal_penatly: not a settable field of PPFParams"),
+    ({"case_params.terminal_penalty": 1}, "case_params.terminal_penalty: expected bool, got int 1"),
+    ({"case_params.dt": "fast"}, "case_params.dt: expected float, got str 'fast'"),
+    ({"case_params.dt": -0.1}, "case_params: PPFParams.dt must be > 0"),
+    ({"case_params.wagner": [0.1, 0.2]}, "case_params.wagner: not a settable field"),
+])
+def test_bad_case_params_name_the_field(overrides, message):
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.").replace("(", r"\(")):
+        build_config("ppf", overrides=overrides)
+
+
+def test_case_params_of_the_other_cases_are_checked_against_their_own_fields():
+    assert build_config("glider", overrides={"case_params.n_updrafts": 4}).case_params == {"n_updrafts": 4}
+    with pytest.raises(ConfigError, match="not a settable field of GliderParams"):
+        build_config("glider", overrides={"case_params.terminal_penalty": True})
+    with pytest.raises(ConfigError, match="not a settable field of SMDParams"):
+        build_config("smd", overrides={"case_params.n_updrafts": 4})
