@@ -100,13 +100,17 @@ def main() -> None:
     }
     sent: collections.Counter[str] = collections.Counter()
     turn: collections.Counter[str] = collections.Counter()
+    cycle_length: collections.Counter[str] = collections.Counter()
+    owed: collections.Counter[str] = collections.Counter()  # variants still to send in one go
     deadline = time.monotonic() + args.seconds
     huge_done = set()
     held_back: list[tuple[str, bytes]] = []  # real fragments re-sent later, out of order
     while time.monotonic() < deadline and sum(sent.values()) < args.max_messages:
         if args.stop_file is not None and args.stop_file.exists():
             break
-        kind = rng.choice(sorted(topics) + ["rpc"] + ["fragment"] * 4)  # fragments matter most
+        # A kind whose full cycle is owed goes first; otherwise a random one, fragments most often.
+        kind = next((k for k in sorted(owed) if owed[k]), None)
+        kind = kind or rng.choice(sorted(topics) + ["rpc"] + ["fragment"] * 4)
         if kind == "rpc":
             payload = rng.choice([rng.randbytes(64), msgpack.packb({"schema": "allocation_request", "v": 1})])
             for _ in session.get(rng.choice([keys.rpc_allocation, keys.rpc_finish]), payload=payload, timeout=0.5):
@@ -117,8 +121,14 @@ def main() -> None:
             if kind == "fragment" and key_payload is not None:
                 held_back.append(key_payload)
             variants = mutations(kind, key_payload[1] if key_payload else None, rng)
-            turn[kind] += 1  # cycle through the variants, so each one is sent
+            if len(variants) != cycle_length[kind]:
+                # A real message was captured, so the run is live and its subscribers are
+                # declared: every variant is sent now, one after another, however short the run.
+                cycle_length[kind], turn[kind] = len(variants), 0
+                owed[kind] = len(variants) if key_payload is not None else 0
             variant, payload = variants[turn[kind] % len(variants)]
+            turn[kind] += 1  # cycle through the variants, so each one is sent
+            owed[kind] = max(owed[kind] - 1, 0)
             key = rng.choice(topics[kind] + ([key_payload[0]] if key_payload else []))
             if kind == "fragment" and variant == "duplicate" and len(held_back) > 3:
                 key, payload = held_back.pop(rng.randrange(len(held_back) - 1))  # an older one: reordered
