@@ -96,10 +96,19 @@ class RunConfig:
         need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
         if not isinstance(self.case_params, dict):
             raise ConfigError(f"case_params: expected a table, got {self.case_params!r}")
-        from common.cases import check_case_params  # (cases do not import the config)
+        if self.case_params:
+            from common.cases import get_case, settable_params  # (cases do not import the config)
+
+            _apply(settable_params(get_case(self.case).params), "case_params.", self.case_params)
+            self.case_spec()  # a value the case's parameter class refuses
+
+    def case_spec(self):
+        """The run's case (common.cases.CaseSpec): its episode limit and case_params applied.
+        Raises ConfigError naming the field the case refuses."""
+        from common.cases import get_case
 
         try:
-            check_case_params(self.case, self.case_params)
+            return get_case(self.case, self.episode_steps, self.case_params)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
 

@@ -70,9 +70,7 @@ def cmd_run(argv: list[str]) -> int:
             raise ConfigError(f"case: the config file says {config.case!r} but the command line says {args.case!r}")
         if args.workers < 1:
             raise ConfigError(f"--workers: must be >= 1 (got {args.workers})")
-        from common.cases import get_case
-
-        case = get_case(config.case, config.episode_steps, config.case_params)
+        case = config.case_spec()
         config.check_episode_limit(case.episode_steps)
         if config.mode == "fixed":
             case.parse_design(config.design)

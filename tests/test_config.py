@@ -24,11 +24,11 @@ def test_case_params_reach_the_case_and_survive_the_run_directorys_config(tmp_pa
 
 
 @pytest.mark.parametrize("overrides, message", [
-    ({"case_params.terminal_penatly": True}, "case_params.terminal_penatly: not a settable field of PPFParams"),
+    ({"case_params.terminal_penatly": True}, "case_params.terminal_penatly: unknown field (allowed: angle_limit, "),
     ({"case_params.terminal_penalty": 1}, "case_params.terminal_penalty: expected bool, got int 1"),
     ({"case_params.dt": "fast"}, "case_params.dt: expected float, got str 'fast'"),
     ({"case_params.dt": -0.1}, "case_params: PPFParams.dt must be > 0"),
-    ({"case_params.wagner": [0.1, 0.2]}, "case_params.wagner: not a settable field"),
+    ({"case_params.wagner": [0.1, 0.2]}, "case_params.wagner: unknown field (allowed: "),
 ])
 def test_bad_case_params_name_the_field(overrides, message):
     with pytest.raises(ConfigError, match=message.replace(".", r"\.").replace("(", r"\(")):
@@ -37,7 +37,10 @@ def test_bad_case_params_name_the_field(overrides, message):
 
 def test_case_params_of_the_other_cases_are_checked_against_their_own_fields():
     assert build_config("glider", overrides={"case_params.n_updrafts": 4}).case_params == {"n_updrafts": 4}
-    with pytest.raises(ConfigError, match="not a settable field of GliderParams"):
+    with pytest.raises(ConfigError, match=r"case_params\.terminal_penalty: unknown field \(allowed: .*n_updrafts"):
         build_config("glider", overrides={"case_params.terminal_penalty": True})
-    with pytest.raises(ConfigError, match="not a settable field of SMDParams"):
+    with pytest.raises(ConfigError, match=r"case_params\.n_updrafts: unknown field \(allowed: .*f_max"):
         build_config("smd", overrides={"case_params.n_updrafts": 4})
+    # built directly (without a run config), the case names its own parameter class
+    with pytest.raises(ValueError, match="case_params.n_updrafts: not a settable field of SMDParams"):
+        get_case("smd", 0, {"n_updrafts": 4})

@@ -82,5 +82,6 @@ def test_evaluate_flies_under_changed_case_parameters_and_names_a_bad_one(short_
     assert a["case_params"] == {} and b["case_params"] == {"f_max": 0.05}
     assert b["mean"] != a["mean"]  # a weaker actuator flies the same episodes differently
     result = evaluate(str(run_dir), "--episodes", "4", "--case-param", "f_maks=1.0")
-    assert result.returncode == 2 and "case_params.f_maks: not a settable field of SMDParams" in result.stderr
+    assert result.returncode == 2 and "case_params.f_maks: unknown field (allowed: " in result.stderr
+    assert "f_max, " in result.stderr  # the allowed fields are SMDParams'
     assert "nothing was flown" in result.stderr

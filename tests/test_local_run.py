@@ -88,7 +88,8 @@ def test_bad_config_names_the_field_and_starts_nothing(tmp_path):
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--total-steps", "1000")
     assert result.returncode == 2 and "total_steps: must be a multiple of n_env=16" in result.stderr
     result = coaegis("run", "ppf", "--run-dir", str(tmp_path / "bad"), "--set", "case_params.terminal_penatly=true")
-    assert result.returncode == 2 and "case_params.terminal_penatly: not a settable field of PPFParams" in result.stderr
+    assert result.returncode == 2 and "case_params.terminal_penatly: unknown field (allowed: " in result.stderr
+    assert "terminal_penalty, " in result.stderr  # the allowed fields are PPFParams'
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--mode", "fixed", "--design", "k=3,c=0")
     assert result.returncode == 2 and "'k': value 3 outside [-1, 1]" in result.stderr
     # co-design needs an episode to fit in an allocation epoch (ppf episodes are 512 steps)

@@ -37,6 +37,8 @@ class CaseSpec:
     episode_steps: int
     make_batch: Callable[[int, Sequence[int]], BatchedSim]
     """make_batch(n_slots, seeds) -> a batched simulator with one seed per slot."""
+    params: object = None
+    """The case's parameters (SMDParams, PPFParams or GliderParams) its batches are built with."""
     named_designs: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     """Designs a user may give by name (e.g. the glider's "feather" baseline)."""
 
@@ -54,26 +56,25 @@ class CaseSpec:
             raise
 
 
+def settable_params(params) -> dict[str, str]:
+    """{field: type name} of the fields of a case's parameters (a dataclass instance) that a
+    run may override: the bool, int and float ones."""
+    kinds = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__) for f in dataclasses.fields(params)}
+    return {k: t for k, t in sorted(kinds.items()) if t in ("bool", "int", "float")}
+
+
 def with_overrides(params, overrides: Mapping | None):
-    """A copy of the case parameters `params` (a dataclass) with `overrides` {field: value};
-    only bool, int and float fields can be overridden. Raises ValueError naming the field
-    (as case_params.<field>) for an unknown field, a wrong type or a value the class refuses."""
+    """A copy of the case parameters `params` (a dataclass) with `overrides` {field: value} of
+    settable_params (type-checked by the run config); raises ValueError naming the field for an
+    unknown one, or quoting the class for a value it refuses."""
     if not overrides:
         return params
-    kinds = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__) for f in dataclasses.fields(params)}
-    settable = sorted(k for k, t in kinds.items() if t in ("bool", "int", "float"))
-    changes = {}
-    for key, value in overrides.items():
-        label = f"case_params.{key}"
-        if key not in settable:
-            raise ValueError(f"{label}: not a settable field of {type(params).__name__} "
-                             f"(allowed: {', '.join(settable)})")
-        kind = kinds[key]
-        if kind == "bool" and not isinstance(value, bool) or kind == "int" and (
-                not isinstance(value, int) or isinstance(value, bool)) or kind == "float" and (
-                not isinstance(value, (int, float)) or isinstance(value, bool)):
-            raise ValueError(f"{label}: expected {kind}, got {type(value).__name__} {value!r}")
-        changes[key] = float(value) if kind == "float" else value
+    settable = settable_params(params)
+    unknown = sorted(set(overrides) - set(settable))
+    if unknown:
+        raise ValueError(f"case_params.{unknown[0]}: not a settable field of {type(params).__name__} "
+                         f"(allowed: {', '.join(settable)})")
+    changes = {k: float(v) if settable[k] == "float" else v for k, v in overrides.items()}
     try:
         return dataclasses.replace(params, **changes)
     except ValueError as exc:
@@ -89,7 +90,7 @@ def _smd(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
     return CaseSpec(
         name="smd", title="spring-mass-damper", design_space=smd.SMD_DESIGN_SPACE,
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
-        make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params),
+        make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), params=params,
     )
 
 
@@ -102,7 +103,7 @@ def _ppf(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
     return CaseSpec(
         name="ppf", title="pitch-plunge-flap aerofoil", design_space=ppf.PPF_DESIGN_SPACE,
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
-        make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params),
+        make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), params=params,
     )
 
 
@@ -117,6 +118,7 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         name="glider", title="thermal-soaring flexible glider", design_space=glider.GLIDER_DESIGN_SPACE,
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
         make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), named_designs=glider.NAMED_DESIGNS,
+        params=params,
     )
 
 
@@ -135,12 +137,6 @@ def get_case(name: str, episode_steps: int = 0, params: Mapping | None = None) -
     if int(episode_steps) != episode_steps or episode_steps < 0:
         raise ValueError(f"episode_steps must be a non-negative int, got {episode_steps!r}")
     return _REGISTRY[name](int(episode_steps), params)
-
-
-def check_case_params(name: str, params: Mapping | None) -> None:
-    """Raise ValueError naming the field if `params` cannot override case `name`'s parameters."""
-    if params and name in _REGISTRY:
-        get_case(name, 0, params)
 
 
 # The seed streams of `slot_seed`, one per use, so no two uses ever draw the same seed:

@@ -19,7 +19,6 @@ import torch
 
 from common import messages
 from common.atomic_io import atomic_torch_save, atomic_write_text
-from common.cases import get_case
 from common.config import ConfigError, RunConfig
 from services.bus import Bus, Event
 from services.design_optimiser.core import OptimiserCore
@@ -33,7 +32,7 @@ log = logging.getLogger("coaegis.optimiser")
 class OptimiserService:
     def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
-        self.case = get_case(config.case, config.episode_steps, config.case_params)
+        self.case = config.case_spec()
         self.core = OptimiserCore(config, self.case)
         self.checkpoints = self.run_dir / "checkpoints"
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -230,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
     setup_logging("optimiser", args.log_level)
     config = load_config(args)
     try:
-        config.check_episode_limit(get_case(config.case, config.episode_steps, config.case_params).episode_steps)
+        config.check_episode_limit(config.case_spec().episode_steps)
     except ConfigError as exc:
         sys.exit(f"error: {exc}")
     torch.set_num_threads(1)

@@ -20,7 +20,6 @@ import torch
 
 from common import messages
 from common.atomic_io import atomic_write_text
-from common.cases import get_case
 from common.config import RunConfig
 from services.bus import Bus, Event
 from services.learner.core import FragmentRejected, LearnerCore
@@ -36,7 +35,7 @@ class LearnerService:
     def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, min_workers: int, startup_timeout: float,
                  resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
-        self.case = get_case(config.case, config.episode_steps, config.case_params)
+        self.case = config.case_spec()
         self.core = LearnerCore(config, self.case)
         self.checkpoint_path = self.run_dir / "checkpoints" / "learner.pt"
         self.resumed = resume

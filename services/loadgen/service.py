@@ -25,7 +25,6 @@ import numpy as np
 
 from common import messages
 from common.atomic_io import atomic_write_text
-from common.cases import get_case
 from common.config import RunConfig
 from services.bus import undeclare_all, zenoh_config
 from services.keys import Keys, check_chunk
@@ -43,7 +42,7 @@ class LoadGenerator:
         import zenoh
 
         self.keys = Keys(run_id)
-        case = get_case(config.case, config.episode_steps, config.case_params)
+        case = config.case_spec()
         ids = [check_chunk(f"{prefix}-{i:04d}", "worker id") for i in range(count)]
         self.workers = [SyntheticWorker(w, config, case, seed=config.seed * 100_003 + i) for i, w in enumerate(ids)]
         self.inbox: queue.Queue = queue.Queue(maxsize=inbox_size)

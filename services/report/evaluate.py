@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.cases import REEVALUATION_STREAM, CaseSpec, get_case, slot_seed
+from common.cases import REEVALUATION_STREAM, CaseSpec, slot_seed
 from common.config import ConfigError, RunConfig, config_from_dict
 from common.ppo import Policy, PPOLearner, policy_from_state
 
@@ -46,7 +46,7 @@ def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> t
             config = dataclasses.replace(config, case_params={**config.case_params, **case_params})
         except ConfigError as exc:
             raise EvaluateError(f"{run_dir}: --case-param: {exc}") from None
-    case = get_case(config.case, config.episode_steps, config.case_params)
+    case = config.case_spec()
     checkpoint = run_dir / "checkpoints" / "learner.pt"
     if not checkpoint.exists():
         raise EvaluateError(f"{run_dir}: no checkpoints/learner.pt (the run has not checkpointed)")

@@ -18,7 +18,6 @@ import time
 import numpy as np
 import torch
 
-from common.cases import get_case
 from common.config import RunConfig
 from services.bus import Bus, Event
 from services.keys import check_chunk
@@ -34,7 +33,7 @@ LEARNER_GRACE_S = 3.0
 class WorkerService:
     def __init__(self, config: RunConfig, bus: Bus, worker_id: str):
         self.bus, self.worker_id = bus, worker_id
-        self.core = WorkerCore(worker_id, config, get_case(config.case, config.episode_steps, config.case_params))
+        self.core = WorkerCore(worker_id, config, config.case_spec())
         self.pending_round: dict | None = None
         self.pending_eval: dict | None = None
         self.learner_seen = False

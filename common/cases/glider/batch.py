@@ -302,9 +302,8 @@ class ThermalGliderBatch(SlotBatch):
     def _section_wind_compiled(self) -> np.ndarray:
         """_section_wind at the current kinematics, compiled; (n, 2 n_sections) m/s (overwritten
         by the next call)."""
-        d = self.data
-        kernel.section_wind(d.xmat, d.xpos, self.params.n_sections, self._sec_table, self.thermals,
-                            self.params.field_size, self._wind)
+        d, p = self.data, self.params
+        kernel.section_wind(d.xmat, d.xpos, p.n_sections, self._sec_table, self.thermals, p.field_size, self._wind)
         return self._wind
 
     def _section_wind(self, p_ac: np.ndarray) -> np.ndarray:
@@ -435,7 +434,7 @@ class ThermalGliderBatch(SlotBatch):
             for k in range(p.control_substeps):
                 step1(m, d)
                 if k == 0:
-                    kernel.section_wind(xmat, xpos, ns, sec, self.thermals, p.field_size, wind)
+                    self._section_wind_compiled()  # into wind
                 loads(xmat, xpos, cvel, com, xfrc, ns, sec, aero, command, max_move, delta, wind, alpha_e)
                 step2(m, d)
                 if not within(qvel_flat, _MAX_DOF_SPEED):

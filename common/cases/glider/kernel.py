@@ -80,11 +80,7 @@ def _lift_drag(a, sec, row, aero):
     (alpha_e wrapped once when outside (-pi, pi)) and, for a stalled section, its _stalled."""
     if not abs(a) < math.pi:
         a = _wrap(a)
-    if a >= aero[ALPHA_STALL_NEG] and a <= aero[ALPHA_STALL]:  # (a NaN lands here too)
-        cl = a * aero[CL_ALPHA] + aero[CL0]
-        cd = cl - aero[CL_MIN_DRAG]
-        return cl, cd * cd * aero[K_CD] + aero[CD0], a
-    if not (a > aero[ALPHA_STALL] or a < aero[ALPHA_STALL_NEG]):  # a NaN
+    if not (a > aero[ALPHA_STALL] or a < aero[ALPHA_STALL_NEG]):  # the linear range (a NaN too)
         cl = a * aero[CL_ALPHA] + aero[CL0]
         cd = cl - aero[CL_MIN_DRAG]
         return cl, cd * cd * aero[K_CD] + aero[CD0], a
@@ -117,6 +113,13 @@ def _lift_drag(a, sec, row, aero):
     return cl, cd, a
 
 
+@njit(cache=True, inline="always")
+def _aero_centre(R, xpos, b, rx, ry):
+    """World position (m) of the aerodynamic centre (rx, ry, 0) (section frame) of body b."""
+    return (R[0] * rx + xpos[b, 0] + R[1] * ry, R[3] * rx + xpos[b, 1] + R[4] * ry,
+            R[6] * rx + xpos[b, 2] + R[7] * ry)
+
+
 @njit(cache=True)
 def apply_section_loads(xmat, xpos, cvel, subtree_com, xfrc_applied, n_side, sec, aero,
                         command, max_move, delta, wind, alpha_e):
@@ -143,11 +146,8 @@ def apply_section_loads(xmat, xpos, cvel, subtree_com, xfrc_applied, n_side, sec
             b = root + 1 + j
             row = g * ns + j
             R = xmat[b]  # R[3 a + k]: world axis a, section axis k
-            rx, ry = sec[row, R_AC_X], sec[row, R_AC_Y]
-            # Aerodynamic centre p_ac = x + R (rx, ry, 0) and its offset from the centre of mass.
-            px = R[0] * rx + xpos[b, 0] + R[1] * ry
-            py = R[3] * rx + xpos[b, 1] + R[4] * ry
-            pz = R[6] * rx + xpos[b, 2] + R[7] * ry
+            # Aerodynamic centre p_ac = x + R r_ac and its offset from the centre of mass.
+            px, py, pz = _aero_centre(R, xpos, b, sec[row, R_AC_X], sec[row, R_AC_Y])
             dx, dy, dz = px - cx, py - cy, pz - cz
             wx, wy, wz = cvel[b, 0], cvel[b, 1], cvel[b, 2]
             # v_ac = v_com + omega x r, minus the wind: the velocity relative to the air.
@@ -220,10 +220,7 @@ def section_wind(xmat, xpos, n_side, sec, thermals, field_size, wind):
         for j in range(ns):
             b = root + 1 + j
             row = g * ns + j
-            R = xmat[b]
-            rx, ry = sec[row, R_AC_X], sec[row, R_AC_Y]
-            px = R[0] * rx + xpos[b, 0] + R[1] * ry
-            py = R[3] * rx + xpos[b, 1] + R[4] * ry
+            px, py, _ = _aero_centre(xmat[b], xpos, b, sec[row, R_AC_X], sec[row, R_AC_Y])
             wind[g, j] = _vertical_wind(px, py, thermals, g, field_size)
 
 
