@@ -17,6 +17,7 @@ from common.ppo import PPOConfig
 
 CASES = ("smd", "ppf", "glider")
 MODES = ("gmm", "uniform", "fixed")
+FINAL_PHASES = ("sample", "fix")
 
 
 class ConfigError(ValueError):
@@ -55,6 +56,19 @@ class RunConfig:
     """Episode time limit in control steps; 0 keeps the case's own (smd 256, ppf 512, glider 1024)."""
     n_eval: int = 8
     """N_eval: designs sampled per component at each evaluation (the paper leaves it open)."""
+    eval_max_batches: int = 1
+    """Adaptive prune evaluation: up to this many batches of n_eval episodes per component, added
+    until every survivor is separated from every pruned component or equivalent to it (below);
+    1: the paper's single batch of N_eval."""
+    eval_z: float = 2.0
+    """Adaptive evaluation: half-width, in standard errors, of the paired interval of two components."""
+    eval_margin: float = 0.1
+    """Adaptive evaluation: indifference margin, as a fraction of the per-episode standard deviation of
+    the evaluation's returns; two components whose paired interval lies within it are tied."""
+    final_phase: str = "sample"
+    """What mode=gmm trains on once the last prune has left one component: "sample" designs from
+    it as Algorithm 1 does, or "fix" its mean design (the design the run reports) and stop
+    updating the mixture, so the policy specialises on the design it will be judged with."""
     design_lr: float = 0.05
     """Adam step size of the mixture update (normalised design coordinates)."""
     design_steps_per_update: int = 1
@@ -84,7 +98,7 @@ class RunConfig:
         need(self.mode in MODES, "mode", f"must be one of {', '.join(MODES)}")
         need(self.mode != "fixed" or bool(self.design), "design", "mode=fixed needs a design such as k=0.5,c=-0.2")
         for name in ("n_env", "n_design", "n_inner", "n_prune", "n_step", "n_eval", "total_steps",
-                     "design_steps_per_update", "checkpoint_every"):
+                     "design_steps_per_update", "checkpoint_every", "eval_max_batches"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.n_freeze >= 0, "n_freeze", "must be >= 0")
         need(self.episode_steps >= 0, "episode_steps", "must be >= 0 (0: the case's own limit)")
@@ -92,6 +106,9 @@ class RunConfig:
         need(0.0 <= self.prune_fraction < 1.0, "prune_fraction", "must be in [0, 1)")
         need(self.design_lr > 0 and math.isfinite(self.design_lr), "design_lr", "must be a positive number")
         need(0 < self.init_std_fraction <= 1, "init_std_fraction", "must be in (0, 1]")
+        need(self.final_phase in FINAL_PHASES, "final_phase", f"must be one of {', '.join(FINAL_PHASES)}")
+        need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
+        need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")
         need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
         need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
         if not isinstance(self.case_params, dict):

@@ -293,7 +293,7 @@ _decode_finish_request = _decode_allocation_request
 
 def _decode_final_report(m: dict) -> dict:
     return {"components": _list(m, "components"), "best_design": _map(m, "best_design"),
-            "best_eval_return": _float(m, "best_eval_return")}
+            "best_eval_return": _float(m, "best_eval_return"), "eval_steps": _int(m, "eval_steps")}
 
 
 def _decode_distribution(m: dict) -> dict:

@@ -329,6 +329,12 @@ class GaussianMixture:
         return info
 
     # ------------------------------------------------------------ pruning
+    @staticmethod
+    def n_to_prune(n_live: int, fraction: float) -> int:
+        """How many of ``n_live`` components a prune at rate ``fraction`` drops (one always survives)."""
+        # The epsilon keeps e.g. 0.29 * 100 = 28.999... from losing a component.
+        return min(math.floor(fraction * n_live + 1e-9), n_live - 1)
+
     def prune(self, eval_returns: Mapping[int, float], fraction: float, *, step: int | None = None) -> list[int]:
         """Drop the worst ``floor(fraction * n_live)`` live components (at least one survives).
 
@@ -354,8 +360,7 @@ class GaussianMixture:
             return (-value if not math.isnan(value) else math.inf, k)
 
         ranked = sorted(live, key=rank_key)  # best first
-        # The epsilon keeps e.g. 0.29 * 100 = 28.999... from losing a component.
-        n_drop = min(math.floor(fraction * len(live) + 1e-9), len(live) - 1)
+        n_drop = self.n_to_prune(len(live), fraction)
         pruned = ranked[::-1][:n_drop]
         for k in pruned:
             self._live[k] = False

@@ -17,6 +17,7 @@ SERVICES = {
     "report": ("services.report.cli", "write paper-style figures of finished runs"),
     "evaluate": ("services.report.evaluate", "fly finished runs' final designs on fresh episodes (fair comparison)"),
     "study": ("services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
+    "sweep": ("services.sweep.cli", "train a fixed design at every grid point: the design space's ground truth"),
     "analyse": ("services.analysis_cli", "critical-speed analysis of a design (pitch-plunge-flap)"),
     "router": ("services.router.cli", "run a Zenoh router for a multi-machine cluster"),
     "certs": ("services.router.certs", "generate a development CA, per-role certificates and passwords"),

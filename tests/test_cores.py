@@ -58,6 +58,17 @@ def test_paper_schedule_prunes_where_the_paper_shows_it():
     # The survivor is the component nearest the synthetic optimum.
     survivor = core.mixture.components()[core.mixture.live_ids[0]]
     assert np.linalg.norm(np.array(survivor["mean"]) - TARGET) < 0.5
+    # Each prune event records what it decided on: N_eval returns per component, best first.
+    for event in core.prune_events:
+        records = event["components"]
+        assert sorted(r["id"] for r in records) == sorted(event["pruned"] + event["survivors"])
+        assert [r["id"] for r in records if r["decision"] == "pruned"] == sorted(
+            event["pruned"], key=lambda c: -event["eval_returns"][str(c)])
+        assert records[0]["decision"] == "best" and records[0]["id"] in event["survivors"]
+        for r in records:
+            assert len(r["returns"]) == config.n_eval
+            assert r["mean"] == pytest.approx(event["eval_returns"][str(r["id"])])
+            assert r["diff_mean"] == pytest.approx(r["mean"] - records[0]["mean"]) and r["diff_mean"] <= 0
 
 
 def test_uniform_and_fixed_modes_never_update_or_prune():
@@ -241,3 +252,73 @@ def test_worker_reports_only_episodes_that_start_with_room_to_finish():
     # and short ones the old rule (report whatever ends) would have counted.
     assert any(length < L for _, length, _ in expected) and len(expected) > n_env // 2
     assert cut_short > 0
+
+
+def evaluate_until_decided(core, returns_of):
+    """An adaptive prune evaluation driven as the optimiser service drives it; returns_of(designs,
+    seeds) gives the returns of one batch."""
+    request = core.start_evaluation(["w"])
+    while True:
+        returns = returns_of(request["designs"], request["seeds"])
+        core.add_eval_result({"request": request["request"], "worker": "w",
+                              "items": np.arange(len(returns), dtype=np.int32), "returns": returns,
+                              "lengths": np.full(len(returns), 256, np.int32)})
+        assert core.evaluation_complete
+        if not core.more_evaluation_needed():
+            break
+        request = core.extend_evaluation(["w"])
+    core.finish_prune_evaluation()
+    return core.prune_events[-1]
+
+
+def gmm_core(**overrides):
+    config = build_config("smd", overrides={"n_eval": 4, "eval_max_batches": 5, **overrides})
+    core = OptimiserCore(config, get_case("smd"))
+    core.new_allocation(0)
+    return core
+
+
+def test_adaptive_evaluation_stops_once_separated_and_runs_to_the_cap_on_a_coin_toss():
+    # component c (items 4c..4c+3) returns -100 c plus the episode's own difficulty: the paired
+    # differences are exactly -100 (c - c'), so one batch separates every pair
+    separated = evaluate_until_decided(gmm_core(), lambda d, s: -100.0 * (np.arange(len(d)) // 4)
+                                       - (s % 89).astype(np.float64))
+    assert separated["batches"] == 1 and separated["unresolved"] == []
+    # every component the same in expectation, noise independent per episode: never resolved,
+    # so every batch up to the cap is flown, each with new designs and new shared episode seeds
+    rng = np.random.default_rng(3)
+    seen = []
+
+    def coin(designs, seeds):
+        seen.append(seeds)
+        return rng.normal(-100.0, 50.0, len(designs))
+
+    core = gmm_core()
+    tossed = evaluate_until_decided(core, coin)
+    assert tossed["batches"] == 5 and tossed["unresolved"]
+    assert all(len(r["returns"]) == 5 * 4 for r in tossed["components"])
+    assert core.eval_steps == 5 * 8 * 4 * 256  # 5 batches of 8 components x 4 episodes of 256 steps
+    assert len({int(x) for batch in seen for x in batch}) == 5 * 4  # 4 new seeds a batch, shared by components
+    # the same return for every component on each episode (common random numbers, no design
+    # effect): the paired differences are all zero, inside the margin: tied after one batch
+    tied = evaluate_until_decided(gmm_core(), lambda d, s: -100.0 - (s % 97).astype(np.float64))
+    assert tied["batches"] == 1 and tied["unresolved"] == []
+    # eval_max_batches = 1 is the paper's single batch, however unresolved
+    assert evaluate_until_decided(gmm_core(eval_max_batches=1), coin)["batches"] == 1
+
+
+def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
+    sample, _, updates_sample = drive_schedule(build_config("smd"))
+    config = build_config("smd", overrides={"final_phase": "fix"})
+    core, prunes, updates = drive_schedule(config)
+    assert prunes == [(61_440, 4), (122_880, 2), (184_320, 1)]
+    last_prune = prunes[-1][0]
+    # the same run up to the last prune; no mixture update after it (sample mode goes on updating)
+    assert updates == [u for u in updates_sample if u <= last_prune] and max(updates_sample) > last_prune
+    (survivor,) = core.mixture.live_ids
+    mean = core.space.clip(np.array(core.mixture.components()[survivor]["mean"]))
+    assert np.array_equal(core.allocation["designs"], np.repeat(mean[None], config.n_env, axis=0))
+    assert set(core.allocation["components"].tolist()) == {survivor}
+    assert core.last_update["reason"].startswith("final phase")
+    with pytest.raises(Exception, match="final_phase"):
+        build_config("smd", overrides={"final_phase": "shrink"})

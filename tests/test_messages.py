@@ -65,7 +65,8 @@ def _build_samples() -> dict[str, dict]:
     rng = np.random.default_rng(0)
     optimiser.add_eval_result({"request": final["request"], "worker": "w1",
                                "items": np.arange(final["n_items"], dtype=np.int32),
-                               "returns": -rng.random(final["n_items"]) * 100})
+                               "returns": -rng.random(final["n_items"]) * 100,
+                               "lengths": np.full(final["n_items"], 256, np.int32)})
     final_report = optimiser.finish_final_evaluation()
 
     rpc = {"version": learner.version, "step": learner.step, "incarnation": learner.incarnation,
@@ -410,6 +411,8 @@ MALFORMED = [
     C("final_report", put("best_eval_return", True), "bad_type", id="final_report-best-return-bool"),
     C("final_report", put("components", {"0": 1}), "bad_type", id="final_report-components-map"),
     C("final_report", put("best_design", [0.1, 0.2]), "bad_type", id="final_report-best_design-list"),
+    C("final_report", put("eval_steps", -1), "out_of_range", id="final_report-eval-steps-negative"),
+    C("final_report", put("eval_steps", 2.5), "bad_type", id="final_report-eval-steps-float"),
     # distribution
     C("distribution", put("phase", "bogus"), "out_of_range", id="distribution-bad-phase"),
     C("distribution", put("phase", ""), "bad_type", id="distribution-empty-phase"),

@@ -231,7 +231,13 @@ def test_tui_render_shows_the_state():
     state.apply_metrics(metrics(8192, -321.5, sps=1500.0))
     state.apply_distribution(distribution(step=8192, epoch=4, phase="codesign", components=four_components(pruned=(1,)),
                                           prune_events=[{"step": 4096, "version": 2, "pruned": [1],
-                                                         "survivors": [0, 2, 3], "eval_returns": {}}],
+                                                         "survivors": [0, 2, 3], "eval_returns": {},
+                                                         "components": [
+                                                             {"id": 2, "mean": -10.0, "sem": 1.5, "diff_mean": 0.0,
+                                                              "diff_sem": None, "decision": "best"},
+                                                             {"id": 1, "mean": -30.25, "sem": 2.0,
+                                                              "diff_mean": -20.25, "diff_sem": 0.5,
+                                                              "decision": "pruned"}]}],
                                           designs=[{"design": [0.25, -0.5], "return": -12.0, "component": 0,
                                                     "epoch": 4}]))
     text = render(state.snapshot(), width=120)
@@ -245,6 +251,7 @@ def test_tui_render_shows_the_state():
     row1 = next(line for line in lines if re.match(r"\s+1\s+no\s", line))
     assert row1.rstrip().endswith("4,096") and "-0.5" in row1
     assert "step 4,096 (v2): pruned [1] -> survivors [0, 2, 3]" in text
+    assert "c2   -10.0 ± 1.5  best" in text and "c1   -30.2 ± 2.0  vs best -20.2 ± 0.5  pruned" in text
     assert "best at k=+0.25, c=-0.5" in text
     narrow = render(state.snapshot(), width=40)
     assert max(len(line) for line in narrow.splitlines()) <= 40

@@ -52,6 +52,8 @@ return {frames: m.frames, step: parseInt(txt('step').replace(/,/g, ''), 10), nLi
         prunedEllipses: sets.filter((d) => d.kind === 'sigma1' && !d.live).length,
         designs: (sets.find((d) => d.kind === 'designs') || {data: []}).data.length,
         pruneLog: document.querySelectorAll('#prune-log li:not(.muted)').length,
+        pruneRows: [...document.querySelectorAll('#prune-log > li:last-child tr.prune-row')].map(
+          (tr) => [...tr.children].map((td) => td.textContent)),
         workers: document.querySelectorAll('#workers li').length};
 """
 
@@ -350,6 +352,12 @@ def test_dashboard_shows_components_prunes_and_the_step_counter(scenario):
                  None)
     assert fewer is not None, [(o["step"], o["nLive"]) for o in obs]
     assert fewer["nComponents"] == 4 and fewer["pruneLog"] >= 1
+    # The first prune's record (the log's last entry): one row per component, best first, with
+    # mean ± s.e. of its n_eval = 4 returns, the paired difference to the best, and the decision.
+    rows = fewer["pruneRows"]
+    assert len(rows) == 4, rows
+    assert [r[4] for r in rows] == ["best", "survived", "pruned", "pruned"], rows
+    assert all(r[3] == "4" and " ± " in r[1] for r in rows) and rows[0][2] == "–" and " ± " in rows[1][2], rows
     steps = [o["step"] for o in obs]
     assert steps == sorted(steps) and len(set(steps)) >= 3, steps  # it advanced live, not only at the end
     final = obs[-1]

@@ -79,6 +79,8 @@ def test_report_of_a_study_writes_every_figure(study, tmp_path):
         assert run.prune_steps() == steps[:-1]
         for step in steps:
             expected[f"landscape_{run.run_id}_step{step}.png"] = pixels(figures.LANDSCAPE_SIZE_2D)
+        if mode == "gmm":  # one prune: one row of the prune-decision figure
+            expected[f"prunes_{run.run_id}.png"] = pixels((10.0, 1.2 + 2.6))
     written = sorted(p.name for p in out.glob("*.png"))
     assert written == sorted(expected)
     for name, size in expected.items():
@@ -92,6 +94,29 @@ def test_report_of_a_study_writes_every_figure(study, tmp_path):
     for run in runs.values():
         assert f"| {run.run_id} |" in md and f"{run.summary['best_eval_return']:,.2f}" in md
     assert "| gmm |" in md and "| uniform |" in md
+
+
+def test_prune_figure_draws_each_components_standard_error(study):
+    """The error bars are the recorded mean ± 1 s.e.; the records are the optimiser's own N_eval returns."""
+    from services.report import prune_figures
+
+    run = load_run(study[("gmm", 0)])
+    (event,) = prune_figures.prune_events_with_records(run)
+    records = event["components"]
+    assert [r["decision"] for r in records] == ["best", "survived", "pruned", "pruned"]
+    for r in records:
+        returns = np.array(r["returns"])
+        assert len(returns) == 2 and r["mean"] == pytest.approx(returns.mean())
+        assert r["sem"] == pytest.approx(returns.std(ddof=1) / np.sqrt(2))
+    fig = prune_figures.prune_figure(run)
+    means_ax = fig.axes[0]
+    # the ±1 s.e. bars: the second of each component's two errorbar containers
+    bars = [c for c in means_ax.containers][1::2]
+    assert len(bars) == 4
+    for r, bar in zip(records, bars):
+        (segments,) = bar.lines[2]
+        (x0, y0), (x1, y1) = segments.get_segments()[0]
+        assert (y0, y1) == pytest.approx((r["mean"] - r["sem"], r["mean"] + r["sem"]))
 
 
 def test_reward_curve_aggregates_seeds_per_mode(study):
@@ -118,7 +143,8 @@ def test_landscape_at_requested_steps_labels_units_and_prunes(study, tmp_path, c
     code, _, err = report_here(capsys, str(gmm), "--out", str(out), "--steps", "4000,99999")
     assert code == 0, err
     run = load_run(gmm)
-    assert sorted(p.name for p in out.glob("*.png")) == ["landscape_%s_step4096.png" % run.run_id, "reward.png"]
+    assert sorted(p.name for p in out.glob("*.png")) == ["landscape_%s_step4096.png" % run.run_id,
+                                                         "prunes_%s.png" % run.run_id, "reward.png"]
     md = (out / "report.md").read_text()
     assert "(requested 4,000)" in md and "no distribution state at or after step 99,999" in md
     index = figures.state_at(run, 4000)

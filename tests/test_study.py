@@ -241,3 +241,30 @@ def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     assert all(r["this_invocation"] == "skipped" for r in second["runs"])
     assert second["by_mode"] == study["by_mode"] and second["figures"] == study["figures"]
     assert elapsed < 30, f"re-running a finished study took {elapsed:.1f} s"
+
+
+def test_paired_comparison_by_hand():
+    """gmm − uniform per seed: +10, +20, +30, +40, −5 → mean 19, sample std 17.82, s.e. 7.97;
+    19 > 2 × 7.97 and 4 of 5 positive: gmm beats uniform. Against fixed: +1, −1, ... ties."""
+    gmm = [-100.0, -90.0, -80.0, -70.0, -105.0]
+    uniform = [-110.0, -110.0, -110.0, -110.0, -100.0]
+    fixed = [-99.0, -91.0, -81.0, -69.0, -106.0]
+    records = [{"mode": m, "seed": s, "fresh_eval": {"mean": v}}
+               for m, values in (("gmm", gmm), ("uniform", uniform), ("fixed", fixed)) for s, v in enumerate(values)]
+    records.append({"mode": "fixed", "seed": 5, "fresh_eval": {"mean": 0.0}})  # no gmm seed 5: not paired
+    c = aggregate.paired(records, "gmm", "uniform")
+    diffs = [10.0, 20.0, 30.0, 40.0, -5.0]
+    assert c["seeds"] == [0, 1, 2, 3, 4] and c["differences"] == pytest.approx(diffs)
+    mean = sum(diffs) / 5
+    sem = math.sqrt(sum((d - mean) ** 2 for d in diffs) / 4 / 5)
+    assert c["mean"] == pytest.approx(mean) and c["sem"] == pytest.approx(sem) and c["positive"] == 4
+    assert c["verdict"] == "gmm beats uniform"
+    assert aggregate.paired(records, "uniform", "gmm")["verdict"] == "gmm beats uniform"
+    assert aggregate.paired(records, "gmm", "fixed")["verdict"] is None  # -1, +1, +1, -1, +1
+    # 3 of 5 positive with a large mean is not enough: the rule asks 4 of 5
+    lopsided = [dict(r) for r in records if r["mode"] != "fixed"]
+    for r, v in zip((r for r in lopsided if r["mode"] == "uniform"), [-110.0, -110.0, -110.0, -60.0, -90.0]):
+        r["fresh_eval"] = {"mean": v}
+    c = aggregate.paired(lopsided, "gmm", "uniform")  # +10, +20, +30, -10, -15
+    assert c["positive"] == 3 and c["verdict"] is None
+    assert aggregate.paired(records[:1], "gmm", "uniform")["sem"] is None

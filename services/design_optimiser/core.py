@@ -22,6 +22,7 @@ import torch
 from common.cases import EVAL_STREAM, CaseSpec, slot_seed
 from common.config import RunConfig
 from common.mixture import GaussianMixture
+from common.prune_record import component_records, unresolved_pairs
 from common.partition import assign_slots
 
 
@@ -52,7 +53,9 @@ class OptimiserCore:
         self.recent = deque(maxlen=512)
         self.last_update: dict = {}
         self.eval_count = 0
+        self.eval_steps = 0  # environment steps flown in evaluations (not training steps)
         self.evaluation: dict | None = None  # the request in flight and the results so far
+        self.eval_batches: list = []  # earlier batches of an adaptive prune evaluation: (groups, returns)
         self.final_report: dict | None = None
         self.evaluating = False
         self.finished = False
@@ -100,12 +103,20 @@ class OptimiserCore:
             return False
         return version % self.config.n_inner == 0 and version > self.allocation["valid_from_version"]
 
+    @property
+    def in_final_phase(self) -> bool:
+        """final_phase = "fix" and the prunes have left one component: train on its mean design."""
+        return (self.mode == "gmm" and self.config.final_phase == "fix" and bool(self.prune_events)
+                and self.mixture.n_live == 1)
+
     def end_outer_iteration(self, step: int, version: int, episodes: list[dict]) -> dict:
         """Update the mixture on the episodes of the iteration that just ended (past the warm start)."""
         self.step, self.version = step, version
         self.outer_iterations += 1
         info = {"stepped": False, "reason": "warm start" if not self.past_freeze else None}
-        if self.mode == "gmm" and self.past_freeze:
+        if self.in_final_phase:
+            info = {"stepped": False, "reason": "final phase: the survivor's mean design is fixed"}
+        elif self.mode == "gmm" and self.past_freeze:
             eps = sorted(episodes, key=lambda e: (e["slot"], e["index"]))
             if eps:
                 slots = np.array([e["slot"] for e in eps])
@@ -125,7 +136,12 @@ class OptimiserCore:
     def new_allocation(self, version: int) -> dict:
         """Sample a design for every slot from its component (gmm), by LHS (uniform) or the fixed one."""
         n = self.config.n_env
-        if self.mode == "gmm":
+        if self.in_final_phase:
+            (survivor,) = self.mixture.live_ids
+            components = np.full(n, survivor, np.int32)
+            designs = np.repeat(self.space.clip(np.array(self.mixture.components()[survivor]["mean"]))[None], n, axis=0)
+            unclipped = designs
+        elif self.mode == "gmm":
             components = self.mixture.allocate(n).astype(np.int32)
             unclipped, designs = self.mixture.sample(components, self.torch_gen)
         elif self.mode == "uniform":
@@ -166,6 +182,11 @@ class OptimiserCore:
                 groups.append(("mean", c, np.repeat(d[None], n_eval, axis=0)))
         else:
             groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_eval, axis=0)))
+        self.eval_batches = []
+        return self._request(groups, workers, final)
+
+    def _request(self, groups: list[tuple[str, int, np.ndarray]], workers: list[str], final: bool) -> dict:
+        n_eval = self.config.n_eval
         designs = np.concatenate([g[2] for g in groups])
         seeds = np.concatenate([self._eval_seeds(n_eval) for _ in groups])
         self.eval_count += 1
@@ -177,6 +198,31 @@ class OptimiserCore:
         self.evaluating = True
         return request
 
+    def more_evaluation_needed(self) -> bool:
+        """Adaptive prune evaluation (eval_max_batches > 1): another batch is due while some
+        survivor-to-be is neither separated from nor equivalent to a component the prune would drop."""
+        ev = self.evaluation
+        flown = len(self.eval_batches) + 1
+        if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.config.eval_max_batches:
+            return False
+        returns = self._group_arrays("samples")
+        n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
+        return bool(unresolved_pairs(returns, n_drop, self.config.eval_z, self._eval_margin(returns)))
+
+    def _eval_margin(self, returns: dict[int, np.ndarray]) -> float:
+        pooled = np.concatenate(list(returns.values()))
+        pooled = pooled[np.isfinite(pooled)]
+        return self.config.eval_margin * float(pooled.std(ddof=1)) if pooled.size > 1 else 0.0
+
+    def extend_evaluation(self, workers: list[str]) -> dict:
+        """The next batch of a prune evaluation: N_eval new designs per live component on N_eval new
+        episode seeds (shared by the components, as in the first batch)."""
+        ev = self.evaluation
+        self.eval_batches.append((ev["groups"], ev["returns"]))
+        groups = [("samples", c, self.mixture.sample(np.full(self.config.n_eval, c), self.torch_gen)[1])
+                  for c in self.mixture.live_ids]
+        return self._request(groups, workers, final=False)
+
     def add_eval_result(self, result: dict) -> bool:
         ev = self.evaluation
         if ev is None or result["request"] != ev["request"]["request"]:
@@ -184,6 +230,8 @@ class OptimiserCore:
         expected = ev["request"]["assignment"].get(result["worker"])
         if expected is None or not np.array_equal(np.sort(result["items"]), expected):
             raise ValueError(f"worker {result['worker']} returned items it was not assigned")
+        new = ~ev["done"][result["items"]]  # a result sent twice counts its steps once
+        self.eval_steps += int(np.asarray(result["lengths"])[new].sum())
         ev["returns"][result["items"]] = result["returns"]
         ev["done"][result["items"]] = True
         return True
@@ -203,15 +251,32 @@ class OptimiserCore:
             start += len(designs)
         return out
 
+    def _group_arrays(self, what: str) -> dict[int, np.ndarray]:
+        """Each component's evaluation returns of one kind of group over every batch of this
+        evaluation, batch after batch, each in episode-seed order."""
+        out: dict[int, list] = {}
+        for groups, returns in [*self.eval_batches, (self.evaluation["groups"], self.evaluation["returns"])]:
+            start = 0
+            for kind, c, designs in groups:
+                if kind == what:
+                    out.setdefault(c, []).append(returns[start:start + len(designs)])
+                start += len(designs)
+        return {c: np.concatenate(parts) for c, parts in out.items()}
+
     def finish_prune_evaluation(self) -> list[int]:
         """Rank the live components by evaluated mean return and prune the worst fraction."""
-        scores = {c: r for what, c, _, r in self._group_returns() if what == "samples"}
+        arrays = self._group_arrays("samples")
+        scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
         pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
         self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
                                   "survivors": self.mixture.live_ids,
-                                  "eval_returns": {str(c): r for c, r in scores.items()}})
-        self.evaluation, self.evaluating = None, False
+                                  "eval_returns": {str(c): r for c, r in scores.items()},
+                                  "components": component_records(arrays, pruned),
+                                  "batches": len(self.eval_batches) + 1,
+                                  "unresolved": [list(p) for p in unresolved_pairs(
+                                      arrays, len(pruned), self.config.eval_z, self._eval_margin(arrays))]})
+        self.evaluation, self.evaluating, self.eval_batches = None, False, []
         return pruned
 
     def finish_final_evaluation(self) -> dict:
@@ -242,7 +307,8 @@ class OptimiserCore:
                                "cov": np.zeros((self.space.dim, self.space.dim)).tolist(),
                                "eval_return": r, "mean_eval_return": r})
         best_design, best_return = max(candidates, key=lambda c: c[1])
-        self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return}
+        self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return,
+                             "eval_steps": self.eval_steps}
         self.evaluation, self.evaluating, self.finished = None, False, True
         return self.final_report
 
@@ -280,7 +346,7 @@ class OptimiserCore:
             "allocation": self.allocation, "unclipped": self.unclipped, "epoch": self.epoch, "step": self.step,
             "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
             "ranking": self.ranking, "prune_events": self.prune_events, "eval_count": self.eval_count,
-            "last_update": self.last_update,
+            "last_update": self.last_update, "eval_steps": self.eval_steps,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -291,5 +357,7 @@ class OptimiserCore:
         for name in ("allocation", "unclipped", "epoch", "step", "version", "outer_iterations", "n_updates",
                      "ranking", "prune_events", "eval_count", "last_update"):
             setattr(self, name, state[name])
+        self.eval_steps = state.get("eval_steps", 0)  # checkpoints of earlier versions did not count them
         self.evaluation, self.evaluating, self.final_report, self.finished = None, False, None, False
+        self.eval_batches = []
         self.observed = []

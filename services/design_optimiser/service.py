@@ -150,10 +150,18 @@ class OptimiserService:
         return self.core.final_report
 
     def evaluate(self, final: bool) -> None:
+        """Evaluate, batch after batch while the core asks for more (adaptive prune evaluation)."""
         pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
                    "a live rollout worker to evaluate on", self.stop)
         request = self.core.start_evaluation(sorted(self.workers), final=final)
         self.publish_state()
+        self.run_evaluation(request)
+        while self.core.more_evaluation_needed():
+            pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
+                       "a live rollout worker to evaluate on", self.stop)
+            self.run_evaluation(self.core.extend_evaluation(sorted(self.workers)))
+
+    def run_evaluation(self, request: dict) -> None:
         payload = messages.encode("eval_request", request)
         self.bus.put_bytes(self.bus.keys.eval_request, payload)
 

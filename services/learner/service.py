@@ -183,6 +183,8 @@ class LearnerService:
                 "final_mean_return_100": float(sum(self.core.recent_returns) / max(len(self.core.recent_returns), 1)),
                 "final_components": report["components"], "best_design": report["best_design"],
                 "best_eval_return": report["best_eval_return"],
+                # the design optimiser's evaluation episodes, as a share of the training steps
+                "eval_steps": report["eval_steps"], "eval_share": report["eval_steps"] / max(self.core.step, 1),
                 "rejected_messages": self.bus.rejection_counts(),
             }
             atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

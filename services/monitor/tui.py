@@ -65,6 +65,11 @@ def render(s: dict, width: int = 100) -> str:
     lines.append(f"prune events: {len(events)}")
     for e in events[-6:]:
         lines.append(f"  step {e['step']:,} (v{e['version']}): pruned {e['pruned']} -> survivors {e['survivors']}")
+        for c in e.get("components") or []:  # mean ± s.e., and the paired difference to the best
+            sem = "" if c["sem"] is None else f" ± {c['sem']:,.1f}"
+            diff = "" if c["decision"] == "best" else f"  vs best {c['diff_mean']:+,.1f}" + (
+                "" if c["diff_sem"] is None else f" ± {c['diff_sem']:,.1f}")
+            lines.append(f"    c{c['id']:<3} {c['mean']:,.1f}{sem}{diff}  {c['decision']}")
     designs = s.get("designs") or []
     if designs:
         best = max(designs, key=lambda d: d["return"])

@@ -38,6 +38,18 @@ def _fmt(x, spec: str = ",.2f") -> str:
     return "–" if x is None else format(x, spec)
 
 
+def load_sweep(sweep_dir: Path) -> dict:
+    import json
+
+    try:
+        sweep = json.loads((sweep_dir / "sweep.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise RunDirError(f"--sweep {sweep_dir}: no readable sweep.json ({exc})") from None
+    if not isinstance(sweep, dict) or not all(k in sweep for k in ("case", "axes", "points", "landscape")):
+        raise RunDirError(f"--sweep {sweep_dir}: sweep.json lacks case, axes, points or landscape")
+    return sweep
+
+
 class Report:
     def __init__(self, runs: list[RunData], out: Path):
         self.runs, self.out = runs, out
@@ -80,6 +92,35 @@ class Report:
                          f"{run.run_id}: the design distribution at step {shown:,}"
                          + (f" (requested {step:,})" if shown != step else "")
                          + " — 1σ/2σ ellipses and means of the components, sampled designs coloured by return.")
+
+    def prunes(self) -> None:
+        from services.report import prune_figures
+
+        for run in self.runs:
+            if not prune_figures.prune_events_with_records(run):
+                continue  # fixed and uniform runs never prune; older runs have no per-component record
+            self.add("Prune decisions", prune_figures.prune_figure(run), f"prunes_{safe_name(run.run_id)}.png",
+                     f"{run.run_id}: at every prune, each component's evaluation mean and its paired difference to "
+                     "the best with ±1 and ±2 standard-error bars, and what the prune decided.")
+
+    def sweep(self, sweep: dict, sweep_dir: Path) -> None:
+        """Each run's component means over its iterations, drawn over a `coaegis sweep` heat map
+        (sweep.json of sweep_dir, read by load_sweep)."""
+        from services.report import sweep_figures
+
+        for run in self.runs:
+            if run.case != sweep.get("case") or not run.states:
+                self.notes.append(f"{run.run_id}: not drawn over the sweep (case {run.case}, the sweep's "
+                                  f"{sweep.get('case')}; {len(run.states)} distribution states)")
+                continue
+            try:
+                fig = sweep_figures.sweep_figure(sweep, [run])
+            except ValueError as exc:
+                self.notes.append(f"{run.run_id}: no sweep overlay ({exc})")
+                continue
+            self.add("Against the sweep", fig, f"sweep_{safe_name(run.run_id)}.png",
+                     f"{run.run_id}: its components' means over the outer iterations (lines, a dot at the last) "
+                     f"over the fresh scores of fixed-design policies from `coaegis sweep` ({sweep_dir.name}).")
 
     def case_figures(self) -> None:
         for run in self.runs:
@@ -166,10 +207,13 @@ def main(argv: list[str] | None = None) -> None:
                                                 "for several)")
     p.add_argument("--steps", help="steps of the design landscapes, e.g. 61440,184320 (default: every prune and "
                                    "the end)")
+    p.add_argument("--sweep", metavar="SWEEP_DIR", help="also draw each run's component means over this `coaegis "
+                                                         "sweep` heat map")
     args = p.parse_args(argv)
     steps = parse_steps(args.steps)
     try:
         runs = [load_run(d) for d in args.run_dirs]
+        sweep = load_sweep(Path(args.sweep)) if args.sweep else None
     except RunDirError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -178,7 +222,10 @@ def main(argv: list[str] | None = None) -> None:
     report = Report(runs, out)
     report.reward()
     report.landscapes(steps)
+    report.prunes()
     report.case_figures()
+    if sweep is not None:
+        report.sweep(sweep, Path(args.sweep))
     (out / "report.md").write_text(report.markdown())
     for _, name, _ in report.figures:
         print(out / name)

@@ -100,6 +100,30 @@ def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np
             "returns": returns.tolist()}
 
 
+def cached_reevaluate(run_dir: str | Path, cache: str | Path, episodes: int) -> dict:
+    """reevaluate(run_dir, episodes) on episode seed set 0, cached as CACHE/<run dir name>.json and
+    reused while the run id and the episode count match (a rerun run directory is flown again)."""
+    from common.atomic_io import atomic_write_text
+
+    run_dir, cache = Path(run_dir), Path(cache)
+    try:
+        run_id = json.loads((run_dir / "summary.json").read_text())["run"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise EvaluateError(f"{run_dir}: not a finished run (summary.json with run: {exc})") from None
+    path = cache / f"{run_dir.name}.json"
+    if path.exists():
+        try:
+            cached = json.loads(path.read_text())
+        except ValueError:
+            cached = {}  # a damaged cache entry is flown again, never trusted
+        if cached.get("run") == run_id and cached.get("episodes") == episodes and "returns" in cached:
+            return cached
+    result = reevaluate(run_dir, episodes)
+    cache.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(result) + "\n")
+    return result
+
+
 def _design_text(design: dict) -> str:
     return ", ".join(f"{k}={v:.4g}" for k, v in design.items())
 

@@ -54,8 +54,37 @@ def mode_statistics(rows: list[dict]) -> dict:
             "final_design": {n: mean_std(r["best_design"][n] for r in done if n in r["best_design"]) for n in names}}
 
 
+BEATS_RULE = ("A beats B when the mean over seeds of the per-seed difference of fresh-episode means (the same "
+              "episodes for both) exceeds 2 standard errors of that mean and the difference is positive in at least "
+              "80 % of the seeds (4 of 5, 3 of 3)")
+
+
+def paired(records: list[dict], a: str, b: str) -> dict:
+    """Mode a against mode b on fresh episodes, seed by seed (common random numbers: every run is
+    flown on the same episodes, so the per-seed difference carries no episode noise of its own)."""
+    fresh = {(r["mode"], r["seed"]): r["fresh_eval"]["mean"] for r in records if "fresh_eval" in r}
+    seeds = sorted(s for (m, s) in fresh if m == a and (b, s) in fresh)
+    diffs = [fresh[(a, s)] - fresh[(b, s)] for s in seeds]
+    n = len(diffs)
+    mean = sum(diffs) / n if n else None
+    sem = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1) / n) if n >= 2 else None
+    need = math.ceil(0.8 * n)
+    verdict = None
+    if sem is not None:
+        for sign, winner, loser in ((1, a, b), (-1, b, a)):
+            if sign * mean > 2 * sem and sum(sign * d > 0 for d in diffs) >= need:
+                verdict = f"{winner} beats {loser}"
+    return {"a": a, "b": b, "seeds": seeds, "differences": diffs, "mean": mean, "sem": sem,
+            "positive": sum(d > 0 for d in diffs), "verdict": verdict}
+
+
 def aggregate(spec: StudySpec, runs: list[PlannedRun], records: list[dict]) -> dict:
-    return {"case": spec.case, "seeds": list(spec.seeds), "modes": list(spec.modes), "design": spec.design,
-            "total_steps": runs[0].config.total_steps if runs else spec.total_steps, "set": list(spec.sets),
-            "std": STD_NOTE, "runs": records,
-            "by_mode": {m: mode_statistics([r for r in records if r["mode"] == m]) for m in spec.modes}}
+    out = {"case": spec.case, "seeds": list(spec.seeds), "modes": list(spec.modes), "design": spec.design,
+           "total_steps": runs[0].config.total_steps if runs else spec.total_steps, "set": list(spec.sets),
+           "std": STD_NOTE, "runs": records,
+           "by_mode": {m: mode_statistics([r for r in records if r["mode"] == m]) for m in spec.modes}}
+    if any("fresh_eval" in r for r in records):
+        modes = list(spec.modes)
+        out["paired"] = [paired(records, a, b) for i, a in enumerate(modes) for b in modes[i + 1:]]
+        out["beats_rule"] = BEATS_RULE
+    return out

@@ -48,6 +48,7 @@ def write_report(run_dirs: list[Path], out: Path) -> tuple[list[dict], list[str]
         return [], [f"no figures: {exc}"]
     report.reward()
     report.landscapes(None)
+    report.prunes()
     report.case_figures()
     (out / "report.md").write_text(report.markdown())
     return [{"file": name, "section": sec, "caption": cap} for sec, name, cap in report.figures], report.notes
@@ -55,17 +56,9 @@ def write_report(run_dirs: list[Path], out: Path) -> tuple[list[dict], list[str]
 
 def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
     """The run's best design on `episodes` fresh episodes (seed set 0), cached per run id and count."""
-    from services.report.evaluate import reevaluate
+    from services.report.evaluate import cached_reevaluate
 
-    run_id = json.loads((run_dir / "summary.json").read_text())["run"]
-    path = cache / f"{run_dir.name}.json"
-    if path.exists():
-        cached = json.loads(path.read_text())
-        if cached.get("run") == run_id and cached.get("episodes") == episodes:
-            return {k: cached[k] for k in ("episodes", "mean", "sem")}
-    result = reevaluate(run_dir, episodes)
-    cache.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(result) + "\n")
+    result = cached_reevaluate(run_dir, cache, episodes)
     return {k: result[k] for k in ("episodes", "mean", "sem")}
 
 

@@ -72,6 +72,17 @@ def render(study: dict) -> str:
         cells = [_num(d[n]["std"], ".4g") if n in d else "–" for n in names]
         cells += [_num(d[n]["mean"], ".4g") if n in d else "–" for n in names]
         lines.append(f"| {mode} | " + " | ".join(cells) + " |")
+    if study.get("paired"):
+        lines += ["", "## Paired comparisons on fresh episodes", "",
+                  f"Per seed, mode A's fresh-episode mean minus mode B's. {study['beats_rule']}.", "",
+                  "| A − B | seeds | per-seed differences | mean ± s.e. | positive | verdict |",
+                  "|---|---|---|---|---|---|"]
+        for c in study["paired"]:
+            diffs = ", ".join(f"{d:+.1f}" for d in c["differences"]) or "–"
+            spread = "" if c["sem"] is None else f" ± {c['sem']:.1f}"
+            mean = "–" if c["mean"] is None else f"{c['mean']:+.1f}{spread}"
+            lines.append(f"| {c['a']} − {c['b']} | {len(c['seeds'])} | {diffs} | {mean} | "
+                         f"{c['positive']}/{len(c['seeds'])} | {c['verdict'] or 'neither beats the other'} |")
     lines += ["", "## Figures", ""]
     lines += [f"- [`{f['file']}`]({f['file']}) — {f['caption']}" for f in study.get("figures", [])] or ["- none"]
     failed = [r for r in runs if r["status"] != "finished"]

@@ -193,14 +193,43 @@ function renderComponents(s) {
   }
 }
 
+function pruneTable(e) {
+  // One row per evaluated component, best first: mean ± s.e. of its N_eval returns and its paired
+  // difference against the best (the j-th episode of every component shares seed j).
+  const table = document.createElement("table");
+  table.className = "prune-table";
+  table.innerHTML = "<thead><tr><th>component</th><th>mean ± s.e.</th><th>vs best ± s.e.</th>" +
+    "<th>episodes</th><th>decision</th></tr></thead>";
+  const body = document.createElement("tbody");
+  for (const c of e.components) {
+    const tr = document.createElement("tr");
+    tr.className = `prune-row ${c.decision}`;
+    const pm = (m, se) => `${fmt(m, 1)}${se === null || se === undefined ? "" : ` ± ${fmt(se, 1)}`}`;
+    const cells = [`<span class="swatch" style="background:${compColor(c.id, 1)}"></span>c${c.id}`,
+                   pm(c.mean, c.sem), c.decision === "best" ? "–" : pm(c.diff_mean, c.diff_sem),
+                   `${c.returns.length}`, c.decision];
+    tr.innerHTML = cells.map((x) => `<td>${x}</td>`).join("");
+    body.appendChild(tr);
+  }
+  table.appendChild(body);
+  return table;
+}
+
 function renderPrunes(s) {
   const ol = $("prune-log");
   ol.innerHTML = "";
   for (const e of [...(s.prune_events || [])].reverse()) {
     const li = document.createElement("li");
-    const rets = Object.entries(e.eval_returns || {}).map(([c, r]) => `c${c} ${fmt(r, 1)}`).join(", ");
-    li.textContent = `step ${fmt(e.step)} (v${e.version}): pruned ${e.pruned.join(", ") || "none"} → ` +
-      `survivors ${e.survivors.join(", ")}` + (rets ? ` · evaluation returns ${rets}` : "");
+    const head = document.createElement("div");
+    head.textContent = `step ${fmt(e.step)} (v${e.version}): pruned ${e.pruned.join(", ") || "none"} → ` +
+      `survivors ${e.survivors.join(", ")}`;
+    li.appendChild(head);
+    if (e.components && e.components.length) {
+      li.appendChild(pruneTable(e));
+    } else {  // runs made before the per-component record: the means alone
+      const rets = Object.entries(e.eval_returns || {}).map(([c, r]) => `c${c} ${fmt(r, 1)}`).join(", ");
+      if (rets) head.textContent += ` · evaluation returns ${rets}`;
+    }
     ol.appendChild(li);
   }
   if (!ol.children.length) {
