@@ -268,3 +268,59 @@ def test_paired_comparison_by_hand():
     c = aggregate.paired(lopsided, "gmm", "uniform")  # +10, +20, +30, -10, -15
     assert c["positive"] == 3 and c["verdict"] is None
     assert aggregate.paired(records[:1], "gmm", "uniform")["sem"] is None
+
+
+def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0) -> Path:
+    path.mkdir(parents=True)
+    land = {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
+            "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
+    (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": [],
+                                                 "landscape": land}))
+    return path
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--sweep", "SWEEP"], "--sweep: needs --evaluate"),
+    (["--sweep", "OTHER_STEPS", "--evaluate", "4"], "--sweep: the sweep trained 8192 steps"),
+    (["--sweep", "OTHER_CASE", "--evaluate", "4"], "--sweep: the sweep is of case 'ppf'"),
+    (["--sweep", "MISSING", "--evaluate", "4"], "--sweep: .* has no readable sweep.json"),
+])
+def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, message):
+    import re
+
+    dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_STEPS": fake_sweep_dir(tmp_path / "s2", total_steps=8192),
+            "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"), "MISSING": tmp_path / "none"}
+    out = tmp_path / "study"
+    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out)]
+    assert run_study(args + [str(dirs.get(x, x)) for x in extra]) == 2
+    assert re.match(f"error: {message}", capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
+    from services.report.evaluate import reevaluate
+    from services.sweep.core import near_optimal
+
+    sweep = fake_sweep_dir(tmp_path / "sweep", p75=-2000.0)
+    out = tmp_path / "study"
+    args = ["study", "smd", "--seeds", "1", "--modes", "gmm", "--workers", "1", "--out", str(out), "--no-progress",
+            "--total-steps", "4096", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
+            "--set", "n_freeze=1", "--set", "n_eval=2", "--evaluate", "4", "--sweep", str(sweep)]
+    result = coaegis(*args, timeout=200)
+    assert result.returncode == 0, result.stderr[-3000:]
+    study = json.loads((out / "study.json").read_text())
+    (rec,) = study["runs"]
+    retrained = out / "retrain" / rec["dir"]
+    summary = json.loads((retrained / "summary.json").read_text())
+    assert summary["mode"] == "fixed" and summary["seed"] == 0 and summary["total_steps"] == 4096
+    assert summary["best_design"] == rec["best_design"]  # bit for bit: the repr-exact design text
+    again = reevaluate(retrained, 4)
+    assert rec["retrain"]["mean"] == again["mean"] and rec["retrain"]["sem"] == again["sem"]
+    land = json.loads((sweep / "sweep.json").read_text())["landscape"]
+    assert rec["retrain"]["near_optimal"] == near_optimal(land, again["mean"], again["sem"])
+    assert study["near_optimal"]["gmm"] == {"judged": 1, "near_optimal": int(rec["retrain"]["near_optimal"])}
+    md = (out / "study.md").read_text()
+    assert "## Near-optimal designs" in md and f"{again['mean']:.1f} ± {again['sem']:.1f}" in md
+    # a second invocation retrains nothing
+    second = coaegis(*args, timeout=120)
+    assert second.returncode == 0 and "retraining 0 final design(s) in fixed mode (1 done before)" in second.stderr

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from common.atomic_io import atomic_write_text
-from services.study import aggregate, markdown
+from services.study import aggregate, markdown, retrain
 from services.study.core import StudyError, StudySpec, parse_modes, plan, read_summary, run_state, seed_range
 from services.study.runner import Job, execute, run_argv
 
@@ -30,6 +30,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--evaluate", type=int, default=0, metavar="N",
                    help="also fly each finished run's best design on N fresh episodes, the same for every run "
                         "(coaegis evaluate; cached in DIR/evaluations); 0: off (default)")
+    p.add_argument("--sweep", metavar="SWEEP_DIR",
+                   help="with --evaluate: retrain every gmm and uniform run's best design in fixed mode (same seed "
+                        "and steps) and judge it near-optimal against this `coaegis sweep`")
     p.add_argument("--no-progress", action="store_true", help="no progress bar from the runs")
     return p
 
@@ -62,6 +65,40 @@ def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
     return {k: result[k] for k in ("episodes", "mean", "sem")}
 
 
+def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, episodes: int, workers: int,
+                  parallel: int, progress: bool, echo) -> int:
+    """Retrain each finished gmm/uniform run's best design alone (resumable, in DIR/retrain) and
+    add its fresh score and near-optimal verdict to the run's record as "retrain"."""
+    from services.report.evaluate import EvaluateError, cached_reevaluate
+
+    planned = retrain.plan_retrains(spec, records, out)
+    try:
+        states = {run.run_dir: run_state(run) for _, run, _ in planned}
+    except StudyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    jobs = [Job(run, states[run.run_dir].action, run_argv(one, run, states[run.run_dir].action, workers, progress),
+                None if parallel == 1 else out / "logs" / f"retrain-{run.name}.log")
+            for _, run, one in planned if states[run.run_dir].action != "skip"]
+    echo(f"retraining {len(jobs)} final design(s) in fixed mode ({len(planned) - len(jobs)} done before)")
+    try:
+        execute(jobs, parallel, echo)
+    except KeyboardInterrupt:
+        echo("interrupted; run the same command again to continue where it stopped")
+        return 130
+    for rec, run, _ in planned:
+        if read_summary(run.run_dir) is None:
+            echo(f"retraining of {rec['dir']} did not finish; its design is not judged")
+            continue
+        try:
+            fresh = cached_reevaluate(run.run_dir, out / "evaluations" / "retrain", episodes)
+        except EvaluateError as exc:
+            echo(f"retraining of {rec['dir']} not evaluated: {exc}")
+            continue
+        rec["retrain"] = retrain.verdict(landscape, fresh)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> None:
     sys.exit(run_study(sys.argv[1:] if argv is None else argv))
 
@@ -81,6 +118,11 @@ def run_study(argv: list[str]) -> int:
             raise StudyError(f"--workers: must be >= 1 (got {workers})")
         runs = plan(spec, out)
         states = {r.name: run_state(r) for r in runs}
+        landscape = None
+        if args.sweep:
+            if not args.evaluate:
+                raise StudyError("--sweep: needs --evaluate N (the retrained designs are scored on fresh episodes)")
+            landscape = retrain.load_landscape(Path(args.sweep), spec, runs[0].config.total_steps)
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -115,7 +157,14 @@ def run_study(argv: list[str]) -> int:
                     rec["fresh_eval"] = fresh_evaluation(r.run_dir, out / "evaluations", args.evaluate)
                 except EvaluateError as exc:
                     evaluation_notes.append(f"not evaluated on fresh episodes: {exc}")
+    if landscape is not None:
+        code = judge_designs(spec, records, landscape, out, args.evaluate, workers, args.parallel, progress, echo)
+        if code:
+            return code
     result = aggregate.aggregate(spec, runs, records)
+    if landscape is not None:
+        result["sweep"] = landscape
+        result["near_optimal"] = retrain.near_optimal_counts(records, spec.modes)
     finished = [r.run_dir for r, rec in zip(runs, records) if rec["status"] == "finished"]
     result["figures"], result["notes"] = write_report(finished, out) if finished else ([], ["no finished run"])
     result["notes"] = result["notes"] + evaluation_notes

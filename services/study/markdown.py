@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 def _num(x, spec: str = ".2f") -> str:
     return "–" if x is None else format(x, spec)
@@ -83,6 +85,21 @@ def render(study: dict) -> str:
             mean = "–" if c["mean"] is None else f"{c['mean']:+.1f}{spread}"
             lines.append(f"| {c['a']} − {c['b']} | {len(c['seeds'])} | {diffs} | {mean} | "
                          f"{c['positive']}/{len(c['seeds'])} | {c['verdict'] or 'neither beats the other'} |")
+    if study.get("sweep"):
+        land = study["sweep"]
+        lines += ["", "## Near-optimal designs", "",
+                  f"Each run's best design trained again alone (mode fixed, the run's seed and steps) and flown on the "
+                  f"same fresh episodes; near-optimal when that score is at or above the 75th percentile of the sweep "
+                  f"`{Path(land['dir']).name}` ({land['p75']:.1f}) minus one standard error of the score. The sweep's "
+                  f"best point scores {land['best']['mean']:.1f}.", "",
+                  "| mode | seed | design | retrained, fresh mean ± s.e. | near-optimal |", "|---|---|---|---|---|"]
+        for r in runs:
+            if "retrain" in r:
+                t = r["retrain"]
+                lines.append(f"| {r['mode']} | {r['seed']} | {_design(r['best_design'])} | {t['mean']:.1f} ± "
+                             f"{t['sem']:.1f} | {'yes' if t['near_optimal'] else 'no'} |")
+        lines += [""] + [f"- {mode}: {c['near_optimal']} of {c['judged']} near-optimal"
+                         for mode, c in study["near_optimal"].items() if c["judged"]]
     lines += ["", "## Figures", ""]
     lines += [f"- [`{f['file']}`]({f['file']}) — {f['caption']}" for f in study.get("figures", [])] or ["- none"]
     failed = [r for r in runs if r["status"] != "finished"]
