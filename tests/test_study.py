@@ -270,26 +270,24 @@ def test_paired_comparison_by_hand():
     assert aggregate.paired(records[:1], "gmm", "uniform")["sem"] is None
 
 
-def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0) -> Path:
+def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("n_env=8",)) -> Path:
     path.mkdir(parents=True)
     land = {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
             "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
-    (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": [],
+    (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": list(sets),
                                                  "landscape": land}))
     return path
 
 
 @pytest.mark.parametrize("extra, message", [
     (["--sweep", "SWEEP"], "--sweep: needs --evaluate"),
-    (["--sweep", "OTHER_STEPS", "--evaluate", "4"], "--sweep: the sweep trained 8192 steps"),
     (["--sweep", "OTHER_CASE", "--evaluate", "4"], "--sweep: the sweep is of case 'ppf'"),
     (["--sweep", "MISSING", "--evaluate", "4"], "--sweep: .* has no readable sweep.json"),
 ])
 def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, message):
     import re
 
-    dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_STEPS": fake_sweep_dir(tmp_path / "s2", total_steps=8192),
-            "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"), "MISSING": tmp_path / "none"}
+    dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"), "MISSING": tmp_path / "none"}
     out = tmp_path / "study"
     args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out)]
     assert run_study(args + [str(dirs.get(x, x)) for x in extra]) == 2
@@ -301,7 +299,8 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     from services.report.evaluate import reevaluate
     from services.sweep.core import near_optimal
 
-    sweep = fake_sweep_dir(tmp_path / "sweep", p75=-2000.0)
+    # the sweep trains its points for 2048 steps with 8 slots: the retraining does too, whatever the study's runs
+    sweep = fake_sweep_dir(tmp_path / "sweep", p75=-2000.0, total_steps=2048, sets=("n_env=8", "n_eval=2"))
     out = tmp_path / "study"
     args = ["study", "smd", "--seeds", "1", "--modes", "gmm", "--workers", "1", "--out", str(out), "--no-progress",
             "--total-steps", "4096", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
@@ -312,7 +311,7 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     (rec,) = study["runs"]
     retrained = out / "retrain" / rec["dir"]
     summary = json.loads((retrained / "summary.json").read_text())
-    assert summary["mode"] == "fixed" and summary["seed"] == 0 and summary["total_steps"] == 4096
+    assert summary["mode"] == "fixed" and summary["seed"] == 0 and summary["total_steps"] == 2048
     assert summary["best_design"] == rec["best_design"]  # bit for bit: the repr-exact design text
     again = reevaluate(retrained, 4)
     assert rec["retrain"]["mean"] == again["mean"] and rec["retrain"]["sem"] == again["sem"]

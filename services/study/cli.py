@@ -67,11 +67,12 @@ def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
 
 def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, episodes: int, workers: int,
                   parallel: int, progress: bool, echo) -> int:
-    """Retrain each finished gmm/uniform run's best design alone (resumable, in DIR/retrain) and
-    add its fresh score and near-optimal verdict to the run's record as "retrain"."""
+    """Retrain each finished gmm/uniform run's best design alone as the sweep trained its points
+    (resumable, in DIR/retrain) and add its fresh score and near-optimal verdict to the run's
+    record as "retrain"."""
     from services.report.evaluate import EvaluateError, cached_reevaluate
 
-    planned = retrain.plan_retrains(spec, records, out)
+    planned = retrain.plan_retrains(spec, records, out, landscape)
     try:
         states = {run.run_dir: run_state(run) for _, run, _ in planned}
     except StudyError as exc:
@@ -122,7 +123,7 @@ def run_study(argv: list[str]) -> int:
         if args.sweep:
             if not args.evaluate:
                 raise StudyError("--sweep: needs --evaluate N (the retrained designs are scored on fresh episodes)")
-            landscape = retrain.load_landscape(Path(args.sweep), spec, runs[0].config.total_steps)
+            landscape = retrain.load_landscape(Path(args.sweep), spec)
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -2,8 +2,8 @@
 
 A co-design run reports a design and a policy that was trained on a whole distribution of
 designs; whether the *design* is good is a separate question from whether its policy is. So each
-finished run's best design is trained again in fixed mode, for the run's own steps and seed, and
-scored on the same fresh episodes as the sweep's points: near-optimal when that score is at or
+finished run's best design is trained again in fixed mode, with the run's seed and the sweep's
+training settings (steps, --set), and scored on the same fresh episodes as the sweep's points: near-optimal when that score is at or
 above the sweep's 75th percentile minus one standard error of it (services.sweep.core).
 """
 
@@ -17,9 +17,9 @@ from services.study.core import StudyError, StudySpec, plan
 from services.sweep.core import design_text, near_optimal
 
 
-def load_landscape(sweep_dir: Path, spec: StudySpec, total_steps: int) -> dict:
-    """The sweep's landscape, refused (naming the field) when it was made for another case or
-    another number of steps than the study's runs: near-optimal compares like with like."""
+def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
+    """The sweep's landscape with the training settings of its points (total_steps, set), refused
+    (naming the field) when it is of another case or has no scored point."""
     try:
         sweep = json.loads((Path(sweep_dir) / "sweep.json").read_text())
         land = sweep["landscape"]
@@ -27,23 +27,24 @@ def load_landscape(sweep_dir: Path, spec: StudySpec, total_steps: int) -> dict:
         raise StudyError(f"--sweep: {sweep_dir} has no readable sweep.json ({exc})") from None
     if sweep.get("case") != spec.case:
         raise StudyError(f"--sweep: the sweep is of case {sweep.get('case')!r}, the study of {spec.case!r}")
-    if sweep.get("total_steps") != total_steps:
-        raise StudyError(f"--sweep: the sweep trained {sweep.get('total_steps')} steps per point, the study's runs "
-                         f"{total_steps}; retrained designs must be compared at the same steps")
+    if not isinstance(sweep.get("total_steps"), int) or not isinstance(sweep.get("set", []), list):
+        raise StudyError(f"--sweep: {sweep_dir}/sweep.json lacks total_steps or set")
     if land.get("p75") is None:
         raise StudyError(f"--sweep: {sweep_dir} has no scored point yet")
-    return {**land, "dir": str(sweep_dir), "set": sweep.get("set", [])}
+    return {**land, "dir": str(sweep_dir), "total_steps": sweep["total_steps"], "set": list(sweep.get("set", []))}
 
 
-def plan_retrains(spec: StudySpec, records: list[dict], out: Path, modes=("gmm", "uniform")) -> list[tuple]:
+def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: dict,
+                  modes=("gmm", "uniform")) -> list[tuple]:
     """(record, its retraining run, the one-run spec of its command line) for every finished run
-    of `modes`: mode fixed at the run's best design (repr-exact), the run's seed, steps and --set."""
+    of `modes`: mode fixed at the run's best design (repr-exact) and the run's seed, trained as the
+    sweep trained its points (its steps and --set), so the score is comparable with theirs."""
     planned = []
     for rec in records:
         if rec["status"] != "finished" or rec["mode"] not in modes:
             continue
         one = StudySpec(spec.case, (rec["seed"],), ("fixed",), design=design_text(rec["best_design"]),
-                        total_steps=spec.total_steps, sets=spec.sets)
+                        total_steps=landscape["total_steps"], sets=tuple(landscape["set"]))
         (run,) = plan(one, out)
         planned.append((rec, dataclasses.replace(run, run_dir=Path(out) / "retrain" / rec["dir"]), one))
     return planned
