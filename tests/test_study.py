@@ -287,7 +287,8 @@ def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("
 def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, message):
     import re
 
-    dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"), "MISSING": tmp_path / "none"}
+    dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"),
+            "MISSING": tmp_path / "none"}
     out = tmp_path / "study"
     args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out)]
     assert run_study(args + [str(dirs.get(x, x)) for x in extra]) == 2

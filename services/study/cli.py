@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 from common.atomic_io import atomic_write_text
 from services.study import aggregate, markdown, retrain
 from services.study.core import StudyError, StudySpec, parse_modes, plan, read_summary, run_state, seed_range
-from services.study.runner import Job, execute, run_argv
+from services.study.runner import Job, execute, run_argv, workers_per_run
 
 
 def parser() -> argparse.ArgumentParser:
@@ -112,11 +111,7 @@ def run_study(argv: list[str]) -> int:
                          design=args.design, total_steps=args.total_steps, sets=tuple(args.set))
         if args.evaluate != 0 and args.evaluate < 2:
             raise StudyError(f"--evaluate: must be 0 (off) or >= 2 episodes (got {args.evaluate})")
-        if args.parallel < 1:
-            raise StudyError(f"--parallel: must be >= 1 (got {args.parallel})")
-        workers = args.workers if args.workers is not None else max(1, (os.cpu_count() or 1) // args.parallel)
-        if workers < 1:
-            raise StudyError(f"--workers: must be >= 1 (got {workers})")
+        workers = workers_per_run(args.parallel, args.workers)
         runs = plan(spec, out)
         states = {r.name: run_state(r) for r in runs}
         landscape = None

@@ -3,8 +3,9 @@
 A co-design run reports a design and a policy that was trained on a whole distribution of
 designs; whether the *design* is good is a separate question from whether its policy is. So each
 finished run's best design is trained again in fixed mode, with the run's seed and the sweep's
-training settings (steps, --set), and scored on the same fresh episodes as the sweep's points: near-optimal when that score is at or
-above the sweep's 75th percentile minus one standard error of it (services.sweep.core).
+training settings (steps, --set), and scored on the same fresh episodes as the sweep's points:
+near-optimal when that score is at or above the sweep's 75th percentile minus one standard error
+of it (services.sweep.core).
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ and each run is isolated: a crash costs that run, never the study.
 
 from __future__ import annotations
 
+import os
 import shlex
 import shutil
 import signal
@@ -17,7 +18,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.launcher.local import _die_with_parent
-from services.study.core import PlannedRun, StudySpec
+from services.study.core import PlannedRun, StudyError, StudySpec
+
+
+def workers_per_run(parallel: int, workers: int | None) -> int:
+    """--parallel and --workers checked; the default spreads the cores over the concurrent runs."""
+    if parallel < 1:
+        raise StudyError(f"--parallel: must be >= 1 (got {parallel})")
+    workers = workers if workers is not None else max(1, (os.cpu_count() or 1) // parallel)
+    if workers < 1:
+        raise StudyError(f"--workers: must be >= 1 (got {workers})")
+    return workers
 
 
 def run_argv(spec: StudySpec, run: PlannedRun, action: str, workers: int, progress: bool) -> list[str]:

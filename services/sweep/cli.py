@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 from common.atomic_io import atomic_write_text
 from services.study.core import StudyError, read_summary, run_state, seed_range
-from services.study.runner import Job, execute, run_argv
+from services.study.runner import Job, execute, run_argv, workers_per_run
 from services.sweep import core
 from services.sweep.core import SweepError
 
@@ -49,13 +48,9 @@ def run_sweep(argv: list[str]) -> int:
     try:
         spec = core.build_spec(args.case, args.grid, seed_range(args.seeds), args.at, args.ranges,
                                args.total_steps, tuple(args.set), args.episodes)
-        if args.parallel < 1:
-            raise SweepError(f"--parallel: must be >= 1 (got {args.parallel})")
         if args.retries < 0:
             raise SweepError(f"--retries: must be >= 0 (got {args.retries})")
-        workers = args.workers if args.workers is not None else max(1, (os.cpu_count() or 1) // args.parallel)
-        if workers < 1:
-            raise SweepError(f"--workers: must be >= 1 (got {workers})")
+        workers = workers_per_run(args.parallel, args.workers)
         planned = core.plan_points(spec, out)
         states = {run.name: run_state(run) for _, run, _ in planned}
     except StudyError as exc:
