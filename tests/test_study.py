@@ -275,7 +275,7 @@ def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("
     land = {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
             "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
     (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": list(sets),
-                                                 "landscape": land}))
+                                                 "seeds": [0], "landscape": land}))
     return path
 
 
@@ -300,17 +300,19 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     from services.report.evaluate import reevaluate
     from services.sweep.core import near_optimal
 
-    # the sweep trains its points for 2048 steps with 8 slots: the retraining does too, whatever the study's runs
+    # the sweep trains its points on seed 0 for 2048 steps with 8 slots: so does the retraining,
+    # whatever the study's runs do (seed 1 here)
     sweep = fake_sweep_dir(tmp_path / "sweep", p75=-2000.0, total_steps=2048, sets=("n_env=8", "n_eval=2"))
     out = tmp_path / "study"
-    args = ["study", "smd", "--seeds", "1", "--modes", "gmm", "--workers", "1", "--out", str(out), "--no-progress",
+    args = ["study", "smd", "--seeds", "2", "--modes", "gmm", "--workers", "1", "--out", str(out), "--no-progress",
             "--total-steps", "4096", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
-            "--set", "n_freeze=1", "--set", "n_eval=2", "--evaluate", "4", "--sweep", str(sweep)]
-    result = coaegis(*args, timeout=200)
+            "--set", "n_freeze=1", "--set", "n_eval=2", "--evaluate", "4", "--sweep", str(sweep), "--parallel", "2"]
+    result = coaegis(*args, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     study = json.loads((out / "study.json").read_text())
-    (rec,) = study["runs"]
-    retrained = out / "retrain" / rec["dir"]
+    rec = study["runs"][1]
+    assert rec["seed"] == 1
+    retrained = out / "retrain" / f"{rec['dir']}-on-s0"
     summary = json.loads((retrained / "summary.json").read_text())
     assert summary["mode"] == "fixed" and summary["seed"] == 0 and summary["total_steps"] == 2048
     assert summary["best_design"] == rec["best_design"]  # bit for bit: the repr-exact design text
@@ -318,9 +320,9 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     assert rec["retrain"]["mean"] == again["mean"] and rec["retrain"]["sem"] == again["sem"]
     land = json.loads((sweep / "sweep.json").read_text())["landscape"]
     assert rec["retrain"]["near_optimal"] == near_optimal(land, again["mean"], again["sem"])
-    assert study["near_optimal"]["gmm"] == {"judged": 1, "near_optimal": int(rec["retrain"]["near_optimal"])}
+    assert study["near_optimal"]["gmm"]["judged"] == 2 and rec["retrain"]["seeds"] == 1
     md = (out / "study.md").read_text()
     assert "## Near-optimal designs" in md and f"{again['mean']:.1f} ± {again['sem']:.1f}" in md
     # a second invocation retrains nothing
     second = coaegis(*args, timeout=120)
-    assert second.returncode == 0 and "retraining 0 final design(s) in fixed mode (1 done before)" in second.stderr
+    assert second.returncode == 0 and "retraining 0 final design(s) in fixed mode (2 done before)" in second.stderr

@@ -67,8 +67,8 @@ def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
 def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, episodes: int, workers: int,
                   parallel: int, progress: bool, echo) -> int:
     """Retrain each finished gmm/uniform run's best design alone as the sweep trained its points
-    (resumable, in DIR/retrain) and add its fresh score and near-optimal verdict to the run's
-    record as "retrain"."""
+    (its seeds, steps and --set; resumable, in DIR/retrain) and add its fresh score and
+    near-optimal verdict to the run's record as "retrain"."""
     from services.report.evaluate import EvaluateError, cached_reevaluate
 
     planned = retrain.plan_retrains(spec, records, out, landscape)
@@ -78,7 +78,7 @@ def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Pa
         print(f"error: {exc}", file=sys.stderr)
         return 2
     jobs = [Job(run, states[run.run_dir].action, run_argv(one, run, states[run.run_dir].action, workers, progress),
-                None if parallel == 1 else out / "logs" / f"retrain-{run.name}.log")
+                None if parallel == 1 else out / "logs" / f"retrain-{run.run_dir.name}.log")
             for _, run, one in planned if states[run.run_dir].action != "skip"]
     echo(f"retraining {len(jobs)} final design(s) in fixed mode ({len(planned) - len(jobs)} done before)")
     try:
@@ -86,16 +86,23 @@ def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Pa
     except KeyboardInterrupt:
         echo("interrupted; run the same command again to continue where it stopped")
         return 130
+    fresh: dict[str, list] = {}
     for rec, run, _ in planned:
         if read_summary(run.run_dir) is None:
-            echo(f"retraining of {rec['dir']} did not finish; its design is not judged")
+            echo(f"retraining {run.run_dir.name} did not finish; {rec['dir']}'s design is not judged")
+            fresh[rec["dir"]] = None
             continue
         try:
-            fresh = cached_reevaluate(run.run_dir, out / "evaluations" / "retrain", episodes)
+            result = cached_reevaluate(run.run_dir, out / "evaluations" / "retrain", episodes)
         except EvaluateError as exc:
-            echo(f"retraining of {rec['dir']} not evaluated: {exc}")
+            echo(f"retraining {run.run_dir.name} not evaluated: {exc}")
+            fresh[rec["dir"]] = None
             continue
-        rec["retrain"] = retrain.verdict(landscape, fresh)
+        if fresh.setdefault(rec["dir"], []) is not None:
+            fresh[rec["dir"]].append(result)
+    for rec in records:
+        if fresh.get(rec["dir"]):  # every seed of the sweep retrained and flown
+            rec["retrain"] = retrain.verdict(landscape, fresh[rec["dir"]])
     return 0
 
 

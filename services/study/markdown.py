@@ -88,8 +88,9 @@ def render(study: dict) -> str:
     if study.get("sweep"):
         land = study["sweep"]
         lines += ["", "## Near-optimal designs", "",
-                  f"Each run's best design trained again alone (mode fixed, the run's seed and steps) and flown on the "
-                  f"same fresh episodes; near-optimal when that score is at or above the 75th percentile of the sweep "
+                  f"Each run's best design trained again alone, as the sweep trained its points (mode fixed, the "
+                  f"sweep's seeds {', '.join(map(str, land['seeds']))}, {land['total_steps']:,} steps), and flown on "
+                  f"the same fresh episodes; near-optimal when that score is at or above the 75th percentile of the sweep "
                   f"`{Path(land['dir']).name}` ({land['p75']:.1f}) minus one standard error of the score. The sweep's "
                   f"best point scores {land['best']['mean']:.1f}.", "",
                   "| mode | seed | design | retrained, fresh mean ± s.e. | near-optimal |", "|---|---|---|---|---|"]

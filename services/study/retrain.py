@@ -2,8 +2,9 @@
 
 A co-design run reports a design and a policy that was trained on a whole distribution of
 designs; whether the *design* is good is a separate question from whether its policy is. So each
-finished run's best design is trained again in fixed mode, with the run's seed and the sweep's
-training settings (steps, --set), and scored on the same fresh episodes as the sweep's points:
+finished run's best design is trained again in fixed mode exactly as the sweep trained its points
+(the sweep's seeds, steps and --set: the same training noise as theirs, so seed luck does not
+decide), and scored on the same fresh episodes as the sweep's points:
 near-optimal when that score is at or above the sweep's 75th percentile minus one standard error
 of it (services.sweep.core).
 """
@@ -15,7 +16,7 @@ import json
 from pathlib import Path
 
 from services.study.core import StudyError, StudySpec, plan
-from services.sweep.core import design_text, near_optimal
+from services.sweep.core import design_text, near_optimal, point_score
 
 
 def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
@@ -32,28 +33,36 @@ def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
         raise StudyError(f"--sweep: {sweep_dir}/sweep.json lacks total_steps or set")
     if land.get("p75") is None:
         raise StudyError(f"--sweep: {sweep_dir} has no scored point yet")
-    return {**land, "dir": str(sweep_dir), "total_steps": sweep["total_steps"], "set": list(sweep.get("set", []))}
+    seeds = sweep.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(x, int) for x in seeds):
+        raise StudyError(f"--sweep: {sweep_dir}/sweep.json has no list of training seeds")
+    return {**land, "dir": str(sweep_dir), "total_steps": sweep["total_steps"], "set": list(sweep.get("set", [])),
+            "seeds": seeds}
 
 
 def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: dict,
                   modes=("gmm", "uniform")) -> list[tuple]:
     """(record, its retraining run, the one-run spec of its command line) for every finished run
-    of `modes`: mode fixed at the run's best design (repr-exact) and the run's seed, trained as the
-    sweep trained its points (its steps and --set), so the score is comparable with theirs."""
+    of `modes` and every seed of the sweep: mode fixed at the run's best design (repr-exact),
+    trained as the sweep trained its points (its seeds, steps and --set)."""
     planned = []
     for rec in records:
         if rec["status"] != "finished" or rec["mode"] not in modes:
             continue
-        one = StudySpec(spec.case, (rec["seed"],), ("fixed",), design=design_text(rec["best_design"]),
-                        total_steps=landscape["total_steps"], sets=tuple(landscape["set"]))
-        (run,) = plan(one, out)
-        planned.append((rec, dataclasses.replace(run, run_dir=Path(out) / "retrain" / rec["dir"]), one))
+        for seed in landscape["seeds"]:
+            one = StudySpec(spec.case, (seed,), ("fixed",), design=design_text(rec["best_design"]),
+                            total_steps=landscape["total_steps"], sets=tuple(landscape["set"]))
+            (run,) = plan(one, out)
+            run_dir = Path(out) / "retrain" / f"{rec['dir']}-on-s{seed}"
+            planned.append((rec, dataclasses.replace(run, run_dir=run_dir), one))
     return planned
 
 
-def verdict(landscape: dict, fresh: dict) -> dict:
-    return {**{k: fresh[k] for k in ("episodes", "mean", "sem")},
-            "near_optimal": near_optimal(landscape, fresh["mean"], fresh["sem"])}
+def verdict(landscape: dict, fresh: list[dict]) -> dict:
+    """The retrained design's score over the sweep's seeds (as a sweep point's) and its verdict."""
+    score = point_score(fresh)
+    return {"episodes": fresh[0]["episodes"], "seeds": len(fresh), "mean": score["mean"], "sem": score["sem"],
+            "near_optimal": near_optimal(landscape, score["mean"], score["sem"])}
 
 
 def near_optimal_counts(records: list[dict], modes) -> dict:
