@@ -92,7 +92,13 @@ def sweep_figure(sweep: dict, runs: list | None = None) -> Figure:
     width_in = left_in + panels * panel_in + (panels - 1) * gap_in + right_in
     fig = Figure(figsize=(width_in, 6.0), dpi=DPI)
     finite = scores[np.isfinite(scores)]
-    vmin, vmax = float(finite.min()), float(finite.max())
+    # A few designs that fail badly (thousands below the rest) would flatten the others into one
+    # colour: the scale starts at Tukey's lower fence (q25 - 1.5 IQR), and the bar says so.
+    q25, q75 = np.percentile(finite, [25, 75])
+    fence = float(q25 - 1.5 * (q75 - q25))
+    clipped = bool(float(finite.min()) < fence)
+    vmin = fence if clipped else float(finite.min())
+    vmax = float(finite.max())
     if vmax <= vmin:
         vmax = vmin + 1.0
     xs, ys = np.array(axes[xi]["values"]), np.array(axes[yi]["values"])
@@ -136,7 +142,8 @@ def sweep_figure(sweep: dict, runs: list | None = None) -> Figure:
             ax.set_title(f"{z['name']} = {z['values'][k]:.4g}" + (f" {z['unit']}" if z["unit"] else "")
                          + (" (run paths projected)" if runs else ""), fontsize=9)
     cax = fig.add_axes(((width_in - right_in + 0.25) / width_in, 0.13, 0.18 / width_in, 0.72))
-    fig.colorbar(mesh, cax=cax, label="fresh-episode return")
+    fig.colorbar(mesh, cax=cax, label="fresh-episode return" + (" (lower outliers in the darkest colour)" if clipped else ""),
+                 extend="min" if clipped else "neither")
     fig.suptitle(title + "\n★ best point, white frames: at or above the 75th percentile, × not scored", fontsize=9)
     _footer(fig, footer)
     return fig
