@@ -275,7 +275,7 @@ def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("
     land = {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
             "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
     (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": list(sets),
-                                                 "seeds": [0], "landscape": land}))
+                                                 "seeds": [0], "episodes": 4, "landscape": land}))
     return path
 
 

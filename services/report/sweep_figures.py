@@ -142,8 +142,8 @@ def sweep_figure(sweep: dict, runs: list | None = None) -> Figure:
             ax.set_title(f"{z['name']} = {z['values'][k]:.4g}" + (f" {z['unit']}" if z["unit"] else "")
                          + (" (run paths projected)" if runs else ""), fontsize=9)
     cax = fig.add_axes(((width_in - right_in + 0.25) / width_in, 0.13, 0.18 / width_in, 0.72))
-    fig.colorbar(mesh, cax=cax, label="fresh-episode return" + (" (lower outliers in the darkest colour)" if clipped else ""),
-                 extend="min" if clipped else "neither")
+    label = "fresh-episode return" + (" (lower outliers in the darkest colour)" if clipped else "")
+    fig.colorbar(mesh, cax=cax, label=label, extend="min" if clipped else "neither")
     fig.suptitle(title + "\n★ best point, white frames: at or above the 75th percentile, × not scored", fontsize=9)
     _footer(fig, footer)
     return fig

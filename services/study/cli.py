@@ -30,8 +30,8 @@ def parser() -> argparse.ArgumentParser:
                    help="also fly each finished run's best design on N fresh episodes, the same for every run "
                         "(coaegis evaluate; cached in DIR/evaluations); 0: off (default)")
     p.add_argument("--sweep", metavar="SWEEP_DIR",
-                   help="with --evaluate: retrain every gmm and uniform run's best design in fixed mode (same seed "
-                        "and steps) and judge it near-optimal against this `coaegis sweep`")
+                   help="with --evaluate: retrain every gmm and uniform run's best design in fixed mode as the sweep "
+                        "trained its points (its seeds, steps and --set) and judge it near-optimal against it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar from the runs")
     return p
 
@@ -64,7 +64,7 @@ def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
     return {k: result[k] for k in ("episodes", "mean", "sem")}
 
 
-def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, episodes: int, workers: int,
+def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, workers: int,
                   parallel: int, progress: bool, echo) -> int:
     """Retrain each finished gmm/uniform run's best design alone as the sweep trained its points
     (its seeds, steps and --set; resumable, in DIR/retrain) and add its fresh score and
@@ -93,7 +93,8 @@ def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Pa
             fresh[rec["dir"]] = None
             continue
         try:
-            result = cached_reevaluate(run.run_dir, out / "evaluations" / "retrain", episodes)
+            # on the sweep's own number of fresh episodes, so the score is a point's in every respect
+            result = cached_reevaluate(run.run_dir, out / "evaluations" / "retrain", landscape["episodes"])
         except EvaluateError as exc:
             echo(f"retraining {run.run_dir.name} not evaluated: {exc}")
             fresh[rec["dir"]] = None
@@ -161,7 +162,7 @@ def run_study(argv: list[str]) -> int:
                 except EvaluateError as exc:
                     evaluation_notes.append(f"not evaluated on fresh episodes: {exc}")
     if landscape is not None:
-        code = judge_designs(spec, records, landscape, out, args.evaluate, workers, args.parallel, progress, echo)
+        code = judge_designs(spec, records, landscape, out, workers, args.parallel, progress, echo)
         if code:
             return code
     result = aggregate.aggregate(spec, runs, records)

@@ -90,9 +90,9 @@ def render(study: dict) -> str:
         lines += ["", "## Near-optimal designs", "",
                   f"Each run's best design trained again alone, as the sweep trained its points (mode fixed, the "
                   f"sweep's seeds {', '.join(map(str, land['seeds']))}, {land['total_steps']:,} steps), and flown on "
-                  f"the same fresh episodes; near-optimal when that score is at or above the 75th percentile of the sweep "
-                  f"`{Path(land['dir']).name}` ({land['p75']:.1f}) minus one standard error of the score. The sweep's "
-                  f"best point scores {land['best']['mean']:.1f}.", "",
+                  f"the same fresh episodes; near-optimal when that score is at or above the 75th percentile of "
+                  f"the sweep `{Path(land['dir']).name}` ({land['p75']:.1f}) minus one standard error of the score. "
+                  f"The sweep's best point scores {land['best']['mean']:.1f}.", "",
                   "| mode | seed | design | retrained, fresh mean ± s.e. | near-optimal |", "|---|---|---|---|---|"]
         for r in runs:
             if "retrain" in r:

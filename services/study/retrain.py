@@ -29,15 +29,16 @@ def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
         raise StudyError(f"--sweep: {sweep_dir} has no readable sweep.json ({exc})") from None
     if sweep.get("case") != spec.case:
         raise StudyError(f"--sweep: the sweep is of case {sweep.get('case')!r}, the study of {spec.case!r}")
-    if not isinstance(sweep.get("total_steps"), int) or not isinstance(sweep.get("set", []), list):
-        raise StudyError(f"--sweep: {sweep_dir}/sweep.json lacks total_steps or set")
+    if not isinstance(sweep.get("total_steps"), int) or not isinstance(sweep.get("set", []), list) \
+            or not isinstance(sweep.get("episodes"), int):
+        raise StudyError(f"--sweep: {sweep_dir}/sweep.json lacks total_steps, set or episodes")
     if land.get("p75") is None:
         raise StudyError(f"--sweep: {sweep_dir} has no scored point yet")
     seeds = sweep.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(x, int) for x in seeds):
         raise StudyError(f"--sweep: {sweep_dir}/sweep.json has no list of training seeds")
     return {**land, "dir": str(sweep_dir), "total_steps": sweep["total_steps"], "set": list(sweep.get("set", [])),
-            "seeds": seeds}
+            "seeds": seeds, "episodes": sweep["episodes"]}
 
 
 def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: dict,
