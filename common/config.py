@@ -13,8 +13,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from common.mixture import WEIGHTS as OUTER_WEIGHTS
-from common.ppo import PPOConfig
+from common.ppo_config import PPOConfig
+
+OUTER_WEIGHTS = ("standardised", "raw")  # the mixture update's episode weights (common.mixture)
 
 CASES = ("smd", "ppf", "glider")
 MODES = ("gmm", "uniform", "fixed")
@@ -79,6 +80,11 @@ class RunConfig:
     (mean 0, std 1 over the update's episodes) or "raw" returns, the paper's Eq. literally."""
     init_std_fraction: float = 0.1
     """Initial standard deviation of every component, as a fraction of each parameter's span."""
+    learner_threads: int = 1
+    """Torch threads of the learner's PPO update (the rollout workers wait for it, so on a
+    machine with more cores than workers it can have them). The update's floats depend on it
+    (torch splits its sums by thread count), not on the machine: a run and its resume use the
+    value in its config."""
     checkpoint_every: int = 10
     """Learner and optimiser checkpoint interval, in PPO updates (and always at the end)."""
     round_timeout_s: float = 120.0
@@ -102,7 +108,7 @@ class RunConfig:
         need(self.mode in MODES, "mode", f"must be one of {', '.join(MODES)}")
         need(self.mode != "fixed" or bool(self.design), "design", "mode=fixed needs a design such as k=0.5,c=-0.2")
         for name in ("n_env", "n_design", "n_inner", "n_prune", "n_step", "n_eval", "total_steps",
-                     "design_steps_per_update", "checkpoint_every", "eval_max_batches"):
+                     "design_steps_per_update", "checkpoint_every", "eval_max_batches", "learner_threads"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.n_freeze >= 0, "n_freeze", "must be >= 0")
         need(self.episode_steps >= 0, "episode_steps", "must be >= 0 (0: the case's own limit)")
@@ -194,6 +200,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "glider": dict(total_steps=6_000_000, n_env=128, n_design=16, n_freeze=10, n_inner=2, n_prune=10,
                    prune_fraction=0.5, n_step=512),
 }
+# Fields of a case's preset that are not the paper's: the glider's 65 536-step PPO update takes
+# 1.8 s on one thread and 1.2 s on two while its two workers wait (docs/results.md).
+RUN_PRESETS: dict[str, dict[str, Any]] = {
+    "glider": dict(learner_threads=2),
+}
 
 # PPOConfig fields a case's preset changes from PPOConfig's defaults (the CleanRL values). The
 # spring-mass-damper trains at a constant learning rate: annealed to zero, the design co-design
@@ -277,7 +288,7 @@ def build_config(case: str = "smd", file: str | Path | None = None, overrides: d
     case = top.get("case", case)
     if case not in PRESETS:
         raise ConfigError(f"case: must be one of {', '.join(CASES)} (got {case!r})")
-    merged = {**PRESETS[case], "case": case, **top}
+    merged = {**PRESETS[case], **RUN_PRESETS.get(case, {}), "case": case, **top}
     try:
         ppo_config = PPOConfig(**{**PPO_PRESETS.get(case, {}), **ppo})
     except ValueError as exc:

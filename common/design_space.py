@@ -22,7 +22,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 
 @dataclass(frozen=True)
@@ -61,6 +60,21 @@ class DesignParameter:
         """Human-readable ``"name in [lower, upper] unit"``."""
         unit = f" {self.unit}" if self.unit else ""
         return f"{self.name} in [{self.lower:g}, {self.upper:g}]{unit}"
+
+
+def latin_hypercube_unit(n: int, d: int, rng: np.random.Generator) -> np.ndarray:
+    """n scrambled Latin-hypercube points in [0, 1)^d: scipy.stats.qmc.LatinHypercube(d,
+    seed=rng).random(n), the same numbers from the same generator (tests/test_design_space.py
+    holds the two together), without importing scipy.stats (~1.4 s, most of the design
+    optimiser's start-up). Like scipy, it draws from a child generator spawned from rng's seed
+    sequence, so rng's own stream does not move."""
+    bit_generator = rng.bit_generator
+    child = np.random.Generator(type(bit_generator)(bit_generator.seed_seq.spawn(1)[0]))
+    positions = child.uniform(size=(n, d))  # where each point sits inside its stratum
+    strata = np.tile(np.arange(1, n + 1), (d, 1))
+    for row in strata:  # one independent permutation of the strata per dimension
+        child.shuffle(row)
+    return (strata.T - positions) / n
 
 
 def _readonly(values: Sequence[float]) -> np.ndarray:
@@ -156,8 +170,7 @@ class DesignSpace:
         """
         if int(n) != n or n < 1:
             raise ValueError(f"latin_hypercube needs n >= 1, got {n!r}")
-        unit = qmc.LatinHypercube(d=self.dim, seed=rng).random(int(n))
-        return self.lower + unit * self.span
+        return self.lower + latin_hypercube_unit(int(n), self.dim, rng) * self.span
 
     # ------------------------------------------------------ names <-> vectors
     def to_dict(self, x) -> dict[str, float]:

@@ -18,6 +18,8 @@ from typing import Any, Callable
 import msgpack
 import numpy as np
 
+from common.timeline import WORKER_PHASES
+
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
 """Hard cap on any message. The largest legitimate ones, glider fragments of 128 slots x 512 steps,
@@ -140,8 +142,13 @@ def _decode_weights(m: dict) -> dict:
     obs_var = unpack_array(m.get("obs_var"), "obs_var", "float64", obs_mean.shape)
     if (obs_var < 0).any():
         raise MessageError("out_of_range", "obs_var: negative variance")
+    # The action std and its log as the learner's torch computes them (workers have no torch).
+    std = unpack_array(m.get("action_std"), "action_std", "float32", (1, None))
+    log_std = unpack_array(m.get("action_log_std"), "action_log_std", "float32", std.shape)
+    if not (std > 0).all():
+        raise MessageError("out_of_range", "action_std: must be positive")
     return {"version": _int(m, "version"), "incarnation": _str(m, "incarnation", max_len=64), "tensors": tensors,
-            "obs_mean": obs_mean, "obs_var": obs_var}
+            "action_std": std, "action_log_std": log_std, "obs_mean": obs_mean, "obs_var": obs_var}
 
 
 def _decode_round(m: dict) -> dict:
@@ -204,6 +211,7 @@ def _decode_fragment(m: dict) -> dict:
         **_episode_arrays(m),
         "sim_s": _float(m, "sim_s"),  # the worker's time in the simulator and in the policy this round
         "policy_s": _float(m, "policy_s"),
+        "timeline": _timeline(m),
     }
     if (np.abs(out["designs"]) > 1.0 + 1e-6).any():
         raise MessageError("out_of_range", "designs: normalised design outside [-1, 1]")
@@ -218,6 +226,19 @@ def _decode_fragment(m: dict) -> dict:
     if (reported > ends).any():
         slot = int(out["slots"][np.flatnonzero(reported > ends)[0]])
         raise MessageError("bad_shape", f"episode_returns: more episodes than episode ends for slot {slot}")
+    return out
+
+
+def _timeline(m: dict) -> dict[str, float]:
+    """The worker's seconds per phase since its previous fragment (common.timeline); a map,
+    possibly empty (a sender that keeps no timeline)."""
+    phases = _map(m, "timeline")
+    unknown = sorted(str(k) for k in phases if k not in WORKER_PHASES)
+    if unknown:
+        raise MessageError("out_of_range", f"timeline: unknown phase {unknown[0][:40]!r}")
+    out = {k: _float(phases, k) for k in WORKER_PHASES if k in phases}
+    if any(v < 0 for v in out.values()):
+        raise MessageError("out_of_range", "timeline: negative seconds")
     return out
 
 

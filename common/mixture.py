@@ -49,10 +49,11 @@ import torch
 from torch.distributions import MultivariateNormal
 from torch.nn.functional import softplus
 
+from common.config import OUTER_WEIGHTS
 from common.design_space import DesignSpace
 
 DTYPE = torch.float64
-WEIGHTS = ("standardised", "raw")  # episode weights of the update's loss
+WEIGHTS = OUTER_WEIGHTS  # episode weights of the update's loss
 
 
 def standardise(returns, eps: float = 1e-8) -> np.ndarray:

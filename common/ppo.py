@@ -6,83 +6,22 @@ The policy sees the (normalised) observation concatenated with the normalised de
 one network controls every design the outer loop proposes.
 
 Nothing here knows about processes or transport: a learner service feeds `PPOLearner` with
-`RolloutBatch`es and ships `PPOLearner.policy_state()` to workers, which rebuild a `Policy`.
+`RolloutBatch`es and ships `PPOLearner.policy_state()` to workers, which rebuild a
+`numpy_policy.Policy` (no torch there). The hyperparameters are `ppo_config.PPOConfig`.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-
-@dataclass
-class PPOConfig:
-    """PPO hyperparameters (defaults follow CleanRL's continuous-action PPO)."""
-
-    learning_rate: float = 3e-4
-    """Adam step size for actor and critic."""
-    anneal_lr: bool = True
-    """Linearly anneal the learning rate to zero over the run's updates."""
-    gamma: float = 0.99
-    """Discount factor."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
-    num_minibatches: int = 8
-    """Minibatches per epoch (4096 transitions -> 512 per minibatch)."""
-    update_epochs: int = 10
-    """Passes over each batch."""
-    norm_adv: bool = True
-    """Normalise advantages within each minibatch."""
-    clip_coef: float = 0.2
-    """Surrogate clipping epsilon."""
-    clip_vloss: bool = True
-    """Clip the value loss around the rollout's value estimates."""
-    ent_coef: float = 0.0
-    """Entropy bonus coefficient."""
-    vf_coef: float = 0.5
-    """Value loss coefficient."""
-    max_grad_norm: float = 0.5
-    """Global gradient-norm clip."""
-    target_kl: float | None = None
-    """Stop the epoch loop early once the approximate KL exceeds this (None: never)."""
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of both actor and critic (tanh)."""
-    init_log_std: float = 0.0
-    """Initial state-independent log standard deviation of the Gaussian policy."""
-    normalize_obs: bool = True
-    """Running mean/std observation normalisation (statistics travel with the weights)."""
-    normalize_reward: bool = True
-    """Scale rewards by the running std of the discounted return (learner-side only)."""
-    clip_obs: float = 10.0
-    """Clip normalised observations to +-clip_obs."""
-    clip_reward: float = 10.0
-    """Clip scaled rewards to +-clip_reward."""
-
-    def __post_init__(self) -> None:
-        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
-        checks = {
-            "learning_rate": self.learning_rate > 0,
-            "gamma": 0 < self.gamma <= 1,
-            "gae_lambda": 0 <= self.gae_lambda <= 1,
-            "num_minibatches": self.num_minibatches >= 1,
-            "update_epochs": self.update_epochs >= 1,
-            "clip_coef": self.clip_coef > 0,
-            "max_grad_norm": self.max_grad_norm > 0,
-            "hidden_sizes": len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(f"ppo.{name}: invalid value {getattr(self, name)!r}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        return d
+from common.numpy_policy import LOG_SQRT_2PI, Policy, normalise_obs, policy_from_state  # noqa: F401 (re-exported)
+from common.ppo_config import PPOConfig
 
 
 class RunningMeanStd:
@@ -112,11 +51,6 @@ class RunningMeanStd:
         self.count = float(state["count"])
 
 
-def normalise_obs(obs: np.ndarray, mean: np.ndarray, var: np.ndarray, clip: float) -> np.ndarray:
-    """(obs - mean) / std, clipped; float32 for the network."""
-    return np.clip((obs - mean) / np.sqrt(var + 1e-8), -clip, clip).astype(np.float32)
-
-
 def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, std)
     nn.init.constant_(layer.bias, bias_const)
@@ -134,8 +68,7 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, out_std: float) -> n
 
 # Diagonal-Gaussian log-density and entropy in closed form: the very ops and constants of
 # torch.distributions.Normal (the same floats, gradients included) minus building the object,
-# and checking its arguments, on every call.
-LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+# and checking its arguments, on every call. (LOG_SQRT_2PI comes with the numpy policy.)
 
 
 def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -168,58 +101,6 @@ class ActorCritic(nn.Module):
             with torch.no_grad():
                 action = torch.normal(mean, std)
         return action, gaussian_log_prob(action, mean, std), gaussian_entropy(std), self.get_value(x)
-
-
-def numpy_layers(net: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(W^T, b) of each Linear of an `mlp`, as float32 arrays for `numpy_mlp`."""
-    return [(layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy())
-            for layer in net if isinstance(layer, nn.Linear)]
-
-
-def numpy_mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
-    """`mlp`'s forward pass in numpy: tanh after every layer but the last."""
-    for w, b in layers[:-1]:
-        x = np.tanh(x @ w + b)
-    w, b = layers[-1]
-    return x @ w + b
-
-
-class Policy:
-    """Inference-side policy a rollout worker rebuilds from a weights message.
-
-    Action noise is supplied by the caller (one generator per env slot), so a slot's
-    actions depend only on its own stream, not on which worker steps it.
-
-    The forward pass runs in numpy on a copy of the weights. A worker calls it once per
-    environment step on ~16 rows, where the cost is per-operation overhead, and numpy's is a
-    few times smaller than torch's (~40 µs a call against ~110 µs for the same ops in torch).
-    Same float32 formulas as `ActorCritic`; outputs agree with it to float32 rounding (numpy's
-    matrix products are not torch's), and are deterministic for a given batch shape.
-    """
-
-    def __init__(self, model: ActorCritic, obs_mean: np.ndarray, obs_var: np.ndarray, clip_obs: float, normalize: bool):
-        self.actor_layers, self.critic_layers = numpy_layers(model.actor_mean), numpy_layers(model.critic)
-        with torch.no_grad():  # std and log(std) rounded as in the learner's log-probs
-            std = torch.exp(model.actor_logstd)
-            self.std, self.log_std = std.numpy().copy(), torch.log(std).numpy().copy()  # (1, act_dim)
-        self.obs_mean, self.obs_var = obs_mean, obs_var
-        self.clip_obs, self.normalize = clip_obs, normalize
-
-    def _inputs(self, obs: np.ndarray, designs_norm: np.ndarray) -> np.ndarray:
-        o = normalise_obs(obs, self.obs_mean, self.obs_var, self.clip_obs) if self.normalize else obs.astype(np.float32)
-        return np.concatenate([o, designs_norm.astype(np.float32)], axis=-1)
-
-    def act(self, obs: np.ndarray, designs_norm: np.ndarray, noise: np.ndarray | None):
-        """Returns (unclipped action, log-prob, value); `noise=None` gives the deterministic mean."""
-        x = self._inputs(obs, designs_norm)
-        mean = numpy_mlp(self.actor_layers, x)
-        action = mean if noise is None else mean + self.std * noise.astype(np.float32)
-        # gaussian_log_prob, written for numpy arrays
-        logprob = (-((action - mean) ** 2) / (2 * self.std**2) - self.log_std - LOG_SQRT_2PI).sum(-1)
-        return action, logprob, numpy_mlp(self.critic_layers, x)[:, 0]
-
-    def value(self, obs: np.ndarray, designs_norm: np.ndarray) -> np.ndarray:
-        return numpy_mlp(self.critic_layers, self._inputs(obs, designs_norm))[:, 0]
 
 
 @dataclass
@@ -314,8 +195,12 @@ class PPOLearner:
     # --- what workers need -------------------------------------------------------------
     def policy_state(self) -> dict:
         """Weights and normaliser statistics a worker needs to act as this version."""
+        with torch.no_grad():  # std and log(std) rounded as in the learner's log-probs
+            std = torch.exp(self.model.actor_logstd)
+            log_std = torch.log(std)
         return {
             "tensors": {k: v.detach().numpy().copy() for k, v in self.model.state_dict().items()},
+            "action_std": std.numpy().copy(), "action_log_std": log_std.numpy().copy(),
             "obs_mean": self.obs_rms.mean.astype(np.float64),
             "obs_var": self.obs_rms.var.astype(np.float64),
         }
@@ -457,11 +342,3 @@ def flat_adam_state(state: dict) -> dict:
     for key in ("exp_avg", "exp_avg_sq"):
         flat[key] = torch.cat([p[key].reshape(-1) for p in per_param])
     return {"state": {0: flat}, "param_groups": [{**state["param_groups"][0], "params": [0]}]}
-
-
-def policy_from_state(state: dict, obs_dim: int, design_dim: int, act_dim: int, config: PPOConfig) -> Policy:
-    """Rebuild an inference `Policy` from `PPOLearner.policy_state()` (e.g. a decoded weights message)."""
-    model = ActorCritic(obs_dim, design_dim, act_dim, config.hidden_sizes, config.init_log_std)
-    model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state["tensors"].items()})
-    return Policy(model, np.asarray(state["obs_mean"]), np.asarray(state["obs_var"]), config.clip_obs,
-                  config.normalize_obs)

@@ -49,7 +49,7 @@ def make_fragment(worker: str = "w1", version: int = 3, T: int = 4, n: int = 2) 
         "last_values": rng.standard_normal(n).astype(np.float32),
         "episode_slots": np.array([1], np.int32), "episode_indices": np.array([0], np.int64),
         "episode_returns": np.array([-12.5]), "episode_lengths": np.array([3], np.int32),
-        "sim_s": 0.004, "policy_s": 0.002,
+        "sim_s": 0.004, "policy_s": 0.002, "timeline": {"mujoco": 0.003, "wait": 0.1},
     }
 
 

@@ -69,3 +69,15 @@ def test_the_spring_mass_damper_preset_trains_at_a_constant_learning_rate_unless
 
     # a run directory's config.toml keeps what the run used, whatever the preset says later
     assert config_from_dict(tomllib.loads(to_toml(told))).ppo.anneal_lr is True
+
+
+def test_the_glider_preset_gives_the_ppo_update_two_threads_and_a_bad_count_is_named():
+    assert build_config("glider").learner_threads == 2
+    assert build_config("smd").learner_threads == 1 and build_config("ppf").learner_threads == 1
+    assert build_config("glider", overrides={"learner_threads": 1}).learner_threads == 1
+    with pytest.raises(ConfigError, match="learner_threads: must be >= 1"):
+        build_config("glider", overrides={"learner_threads": 0})
+    import tomllib
+
+    told = build_config("glider", overrides={"learner_threads": 3})
+    assert config_from_dict(tomllib.loads(to_toml(told))).learner_threads == 3

@@ -172,3 +172,16 @@ def test_validate(space):
         space.validate(["a", 0.0, 0.2])
     with pytest.raises(ValueError, match="'k'.*outside"):
         space.validate({"k": -2.0, "c": 0.0, "S_ref": 0.2})
+
+
+@pytest.mark.parametrize("n, d, seed", [(1, 1, 0), (8, 2, 3), (16, 2, 0), (5, 7, 11), (100, 3, 42)])
+def test_our_latin_hypercube_draws_scipys_numbers_and_leaves_the_generator_as_scipy_does(n, d, seed):
+    from scipy.stats import qmc
+
+    from common.design_space import latin_hypercube_unit
+
+    ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
+    np.testing.assert_array_equal(latin_hypercube_unit(n, d, ours), qmc.LatinHypercube(d=d, seed=theirs).random(n))
+    # the next draws and the next spawned children of the caller's generator agree too
+    np.testing.assert_array_equal(ours.random(4), theirs.random(4))
+    np.testing.assert_array_equal(latin_hypercube_unit(n, d, ours), qmc.LatinHypercube(d=d, seed=theirs).random(n))

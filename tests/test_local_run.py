@@ -47,6 +47,22 @@ def test_run_directory_holds_everything(short_run):
                    "mean_return_100"):
         assert column in rows[0]
     assert {"learner/policy_loss", "learner/approx_kl", "learner/steps_per_s"} <= tensorboard_tags(run_dir / "tb")
+    # timeline.csv: per round the learner's phases and each worker's (common.timeline)
+    timeline = list(csv.DictReader(open(run_dir / "timeline.csv")))
+    learner = [r for r in timeline if r["role"] == "learner"]
+    assert [int(r["step"]) for r in learner] == [int(r["step"]) for r in rows]
+    for r, m in zip(learner, rows):
+        assert abs(float(r["update"]) - float(m["update_s"])) < 0.05
+        assert float(r["collect_wait"]) >= float(r["ingest"]) >= 0
+    workers = [r for r in timeline if r["role"] == "worker"]
+    assert len({r["process"] for r in workers}) == 2 and len(workers) == 2 * len(rows)
+    for r in workers:
+        seconds = {k: float(r[k]) for k in ("mujoco", "aero", "env", "reset", "policy", "rollout", "design", "eval",
+                                            "send", "wait")}
+        assert min(seconds.values()) >= 0
+        assert seconds["env"] > 0 and seconds["policy"] > 0  # every round steps the smd and its policy
+        assert seconds["mujoco"] == seconds["aero"] == 0  # the smd has neither
+    assert sum(float(r["eval"]) for r in workers) > 0  # the prunes' evaluations
     assert (run_dir / "checkpoints" / "learner.pt").stat().st_size > 0
     assert (run_dir / "checkpoints" / "optimiser.pt").stat().st_size > 0
     assert not list((run_dir / "checkpoints").glob("*.tmp"))
@@ -200,6 +216,8 @@ def test_killed_learner_or_optimiser_restarts_from_checkpoints_with_the_same_res
     assert strip_volatile(summary) == strip_volatile(reference)
     steps = [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
     assert steps == list(range(2048, 16385, 2048))  # rows after a checkpoint are replaced, not repeated
+    timeline = [int(r["step"]) for r in csv.DictReader(open(run_dir / "timeline.csv")) if r["role"] == "learner"]
+    assert timeline == steps
 
 
 def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_run, tmp_path):

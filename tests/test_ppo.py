@@ -273,3 +273,31 @@ def test_a_checkpoint_with_per_tensor_adam_state_still_loads():
     assert torch.equal(loaded["exp_avg"], torch.cat([m.reshape(-1) for m in moments]))
     assert torch.equal(loaded["exp_avg_sq"], 2 * torch.cat([m.reshape(-1) for m in moments]))
     assert float(loaded["step"]) == 7.0
+
+
+def test_a_rollout_worker_imports_neither_torch_nor_scipy():
+    """Workers act with the numpy policy: importing the worker service pulls in neither torch
+    (~2 s and ~300 MB) nor scipy.stats (~1.4 s), so a worker starts in a fraction of a second."""
+    import subprocess
+    import sys
+
+    code = ("import sys, services.rollout_worker.service, common.config, common.cases; "
+            "print(sorted(m for m in ('torch', 'scipy.stats') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_a_policy_rejects_tensors_that_do_not_make_the_configured_network():
+    config = PPOConfig(hidden_sizes=(8, 8))
+    state = PPOLearner(3, 1, 2, 4, config, total_updates=1, seed=0).policy_state()
+    policy_from_state(state, 3, 1, 2, config)  # the control: it fits
+    with pytest.raises(ValueError, match="actor_mean.0: shapes"):
+        policy_from_state(state, 4, 1, 2, config)
+    with pytest.raises(KeyError, match="critic.4.weight"):
+        policy_from_state({**state, "tensors": {k: v for k, v in state["tensors"].items() if k != "critic.4.weight"}},
+                          3, 1, 2, config)
+    with pytest.raises(KeyError, match="unexpected tensor extra"):
+        policy_from_state({**state, "tensors": {**state["tensors"], "extra": np.zeros(1, np.float32)}}, 3, 1, 2, config)
+    with pytest.raises(ValueError, match=r"must be \(1, 2\)"):
+        policy_from_state({**state, "action_std": np.ones((1, 3), np.float32)}, 3, 1, 2, config)

@@ -96,6 +96,8 @@ class ThermalGliderEnv(SingleSlotEnv):
                 raise RuntimeError(
                     "rgb_array rendering needs an OpenGL backend: set MUJOCO_GL=egl (GPU/EGL) or "
                     f"MUJOCO_GL=osmesa (software, apt install libosmesa6) ({type(exc).__name__}: {exc})") from exc
+        mujoco.mj_kinematics(self.sim.model, self.sim.data)  # body poses of the current qpos (a step leaves
+        # them one physics step behind, and an auto-reset does not recompute them)
         camera = mujoco.MjvCamera()
         camera.lookat[:] = self.sim.data.qpos[0:3]
         camera.distance = max(3.0, 2.0 * self.sim.layouts[0].span)

@@ -50,6 +50,7 @@ class LearnerCore:
         self.plan: dict | None = None
         self.ever_assigned: dict[str, set[int]] = {}  # this round: worker -> every slot it was given
         self.pieces: list[dict] = []
+        self.round_timelines: dict[str, dict[str, float]] = {}  # worker -> seconds per phase, last round
         self.done = np.zeros(config.n_env, bool)
         self.recent_returns: list[float] = []
         self.started = time.monotonic()
@@ -64,6 +65,7 @@ class LearnerCore:
         state = self.ppo.policy_state()
         return {"version": self.version, "incarnation": self.incarnation,
                 "tensors": {k: v.astype(np.float32) for k, v in state["tensors"].items()},
+                "action_std": state["action_std"], "action_log_std": state["action_log_std"],
                 "obs_mean": state["obs_mean"], "obs_var": state["obs_var"]}
 
     def episodes_message(self) -> dict:
@@ -169,6 +171,11 @@ class LearnerCore:
         stats["assigned_workers"] = float(len(self.plan["assignment"]))
         stats["fragments"] = float(len(self.pieces))
         pieces = self.pieces
+        self.round_timelines = {}  # worker -> its seconds per phase (common.timeline) for this round
+        for p in pieces:
+            mine = self.round_timelines.setdefault(p["worker"], {})
+            for phase, seconds in p.get("timeline", {}).items():
+                mine[phase] = mine.get(phase, 0.0) + seconds
         # The round's episodes in (slot, episode index) order, whatever the worker split: the
         # last-100 window and its float sums then do not depend on how many workers there were.
         episodes = {f: np.concatenate([p[f] for p in pieces]) for f in _EPISODE_FIELDS}

@@ -21,9 +21,10 @@ import torch
 from common import messages
 from common.atomic_io import atomic_write_text
 from common.config import RunConfig
+from common.timeline import LEARNER_PHASES, PhaseClock
 from services.bus import Bus, Event
 from services.learner.core import FragmentRejected, LearnerCore
-from services.learner.records import RunRecorder
+from services.learner.records import RunRecorder, TimelineRecorder
 from services.runtime import (
     ServiceError, StopFlag, load_config, open_bus, pump_until, service_arguments, setup_logging,
 )
@@ -132,31 +133,42 @@ class LearnerService:
                    self.startup_timeout, f"the design optimiser and {self.min_workers} rollout worker(s)", self.stop)
         log.info("starting at step %d: %d worker(s) live, %d rounds of %d x %d steps", self.core.step,
                  len(self.workers), cfg.num_rounds, cfg.n_step, cfg.n_env)
-        recorder = RunRecorder(self.run_dir, resume_step=self.core.step if self.resumed else None)
+        resume_step = self.core.step if self.resumed else None
+        recorder = RunRecorder(self.run_dir, resume_step=resume_step)
+        timeline = TimelineRecorder(self.run_dir, resume_step=resume_step)
+        clock = PhaseClock(LEARNER_PHASES)
         started = time.monotonic()
         wait_s = 0.0
         last_checkpoint = self.core.version
         try:
             while not self.core.finished:
                 t0 = time.monotonic()
-                self.weights_payload = messages.encode("weights", self.core.weights_message())
-                self.bus.put_bytes(keys.weights, self.weights_payload)
-                allocation = self.request("allocation", keys.rpc_allocation, "allocation")
+                with clock.timing("publish"):
+                    self.weights_payload = messages.encode("weights", self.core.weights_message())
+                    self.bus.put_bytes(keys.weights, self.weights_payload)
+                with clock.timing("alloc_wait"):
+                    allocation = self.request("allocation", keys.rpc_allocation, "allocation")
                 t_alloc = time.monotonic()
-                # Checkpoint only where the optimiser has one too: the start of an outer iteration.
-                at_epoch_start = allocation["valid_from_version"] == self.core.version
-                if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
-                    self.core.checkpoint(self.checkpoint_path)
-                    last_checkpoint = self.core.version
+                with clock.timing("publish"):
+                    # Checkpoint only where the optimiser has one too: the start of an outer iteration.
+                    at_epoch_start = allocation["valid_from_version"] == self.core.version
+                    if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
+                        self.core.checkpoint(self.checkpoint_path)
+                        last_checkpoint = self.core.version
                 while not self.workers:
                     self.wait_for_worker()
-                self.round_payload = messages.encode("round", self.core.plan_round(sorted(self.workers), allocation))
-                self.bus.put_bytes(keys.round, self.round_payload)
+                with clock.timing("publish"):
+                    plan = self.core.plan_round(sorted(self.workers), allocation)
+                    self.round_payload = messages.encode("round", plan)
+                    self.bus.put_bytes(keys.round, self.round_payload)
                 t_round, self.ingest_s = time.monotonic(), 0.0
-                self.wait_for_round()
+                with clock.timing("collect_wait"):
+                    self.wait_for_round()
+                clock.add("ingest", self.ingest_s)
                 t1 = time.monotonic()
                 wait_s += t1 - t0
-                stats = self.core.update()
+                with clock.timing("update"):
+                    stats = self.core.update()
                 stats["update_s"] = time.monotonic() - t1
                 # This round's bus time, split: the optimiser's answer (its update, evaluation and
                 # pruning included) and gathering every slot's fragment after the round went out.
@@ -165,10 +177,12 @@ class LearnerService:
                 stats["ingest_s"] = self.ingest_s
                 stats["bus_wait_s"] = wait_s
                 stats["workers"] = float(len(self.workers))
-                recorder.record(self.core.step, stats)
-                self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
-                                                       "values": {k: float(v) for k, v in stats.items()}},
-                             droppable=True)
+                with clock.timing("publish"):
+                    recorder.record(self.core.step, stats)
+                    self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
+                                                           "values": {k: float(v) for k, v in stats.items()}},
+                                 droppable=True)
+                timeline.record(self.core.step, self.core.version, clock.take(), self.core.round_timelines)
             # The final policy, for reports and evaluation (a resume from it goes straight to the end).
             self.core.checkpoint(self.checkpoint_path)
             self.weights_payload = messages.encode("weights", self.core.weights_message())
@@ -193,6 +207,7 @@ class LearnerService:
             return summary
         finally:
             recorder.close()
+            timeline.close()
 
     def wait_for_worker(self) -> None:
         deadline, last_note = time.monotonic() + self.config.peer_wait_s, 0.0
@@ -240,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     setup_logging("learner", args.log_level)
     config = load_config(args)
-    torch.set_num_threads(1)
+    torch.set_num_threads(config.learner_threads)  # the PPO update's threads (see RunConfig)
     bus = open_bus(args)
     try:
         LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout, args.resume).run()

@@ -86,7 +86,7 @@ class SyntheticWorker:
             "rewards": np.broadcast_to(per_step, (T, n)).copy(),
             "terminations": ends, "truncations": np.zeros((T, n), bool),
             "values": np.zeros((T, n), np.float32), "bootstrap_values": np.zeros((T, n), np.float32),
-            "last_values": np.zeros(n, np.float32), "sim_s": 0.0, "policy_s": 0.0,
+            "last_values": np.zeros(n, np.float32), "sim_s": 0.0, "policy_s": 0.0, "timeline": {},
         }
         ep_t, ep_i = np.nonzero(ends)
         order = np.lexsort((ep_t, ep_i))  # by slot, then time: each slot's counter in order

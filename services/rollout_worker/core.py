@@ -13,7 +13,40 @@ import numpy as np
 
 from common.cases import ENV_STREAM, NOISE_STREAM, CaseSpec, slot_seed
 from common.config import RunConfig
-from common.ppo import Policy, policy_from_state
+from common.numpy_policy import Policy, policy_from_state
+from common.timeline import WORKER_PHASES, PhaseClock, take_sim_seconds
+
+
+class SimPool:
+    """Batched simulators kept for reuse, by slot count, so that a worker builds a case's model
+    once per batch size instead of once per allocation epoch and evaluation (a glider model takes
+    seconds to compile from MJCF; reused, its designs are written in place).
+
+    Only simulators whose class sets `reusable = True` are kept: their contract is that
+    reseeding every slot and setting every slot's design before a reset leaves them exactly as
+    a fresh batch with those seeds and designs (tests/test_glider_model.py holds the glider to it).
+    """
+
+    def __init__(self, case: CaseSpec, reuse: bool = True, max_spare: int = 4):
+        self.case, self.reuse, self.max_spare = case, reuse, max_spare
+        self.spare: list = []  # most recently returned last
+        self.built = 0  # simulators made from scratch
+
+    def take(self, n: int, seeds: list[int]):
+        """A simulator of n slots seeded with `seeds` (one per slot); set every slot's design next."""
+        for i in range(len(self.spare) - 1, -1, -1):
+            if self.spare[i].n_slots == n:
+                sim = self.spare.pop(i)
+                sim.reseed(np.arange(n), seeds)
+                return sim
+        self.built += 1
+        return self.case.make_batch(n, seeds)
+
+    def give(self, sim) -> None:
+        """Return a simulator no longer stepped."""
+        if self.reuse and getattr(sim, "reusable", False):
+            self.spare.append(sim)
+            del self.spare[:-self.max_spare]
 
 
 class SlotGroup:
@@ -34,7 +67,7 @@ class SlotGroup:
         generation = alloc["epoch"] if version == alloc["valid_from_version"] else 1_000_000 + version
         self.slots = np.array(sorted(int(x) for x in slots), np.int32)
         n = len(self.slots)
-        self.sim = case.make_batch(n, [slot_seed(seed, int(x), ENV_STREAM, generation) for x in self.slots])
+        self.sim = worker.sims.take(n, [slot_seed(seed, int(x), ENV_STREAM, generation) for x in self.slots])
         self.designs = alloc["designs"][self.slots].astype(np.float64)
         self.components = alloc["components"][self.slots].astype(np.int32)
         rows = np.arange(n)
@@ -48,10 +81,11 @@ class SlotGroup:
 
 
 class WorkerCore:
-    def __init__(self, worker_id: str, config: RunConfig, case: CaseSpec):
+    def __init__(self, worker_id: str, config: RunConfig, case: CaseSpec, reuse_sims: bool = True):
         self.worker_id, self.config, self.case = worker_id, config, case
         self.space = case.design_space
-        self.groups: list[SlotGroup] = []
+        self.sims = SimPool(case, reuse=reuse_sims)
+        self._groups: list[SlotGroup] = []
         self.epoch = -1
         self.incarnation = ""  # the learner process whose versions we follow
         self.done: dict[int, set[int]] = {}  # version -> slots already stepped for it
@@ -60,6 +94,20 @@ class WorkerCore:
         self.policy: Policy | None = None
         self.policy_version = -1
         self.eval_cache: dict[int, dict] = {}
+        self.clock = PhaseClock(WORKER_PHASES)  # sent with every fragment, see common.timeline
+
+    @property
+    def groups(self) -> list[SlotGroup]:
+        return self._groups
+
+    @groups.setter
+    def groups(self, groups: list[SlotGroup]) -> None:
+        """Replacing the groups hands the simulators of those dropped back to the pool."""
+        kept = {id(g) for g in groups}
+        for g in self._groups:
+            if id(g) not in kept:
+                self.sims.give(g.sim)
+        self._groups = groups
 
     @property
     def slots(self) -> np.ndarray:
@@ -105,8 +153,10 @@ class WorkerCore:
         todo = sorted(target - done)
         if todo:
             steps_left = self.config.epoch_steps_left(alloc["valid_from_version"], version)
-            self._regroup(np.array(todo, np.int32), alloc, version, steps_left, first_piece=not done)
+            with self.clock.timing("design"):
+                self._regroup(np.array(todo, np.int32), alloc, version, steps_left, first_piece=not done)
             output = self._rollout(version, alloc["epoch"], msg["n_steps"], np.array(todo, np.int32), steps_left)
+            output[0]["timeline"] = self.clock.take(rest="wait")
             self.outputs[(version, tuple(todo))] = output
             done.update(todo)
         return [o for k, o in sorted(self.outputs.items()) if k[0] == version and set(k[1]) <= target]
@@ -120,7 +170,9 @@ class WorkerCore:
         held = {int(x) for g in self.groups for x in g.slots[g.active]}
         new = sorted(wanted - held)
         if new:
-            self.groups.append(SlotGroup(self, np.array(new, np.int32), alloc, version, steps_left))
+            group = SlotGroup(self, np.array(new, np.int32), alloc, version, steps_left)
+            take_sim_seconds(group.sim)  # its first resets are part of making it
+            self.groups.append(group)
 
     def _rollout(self, version: int, epoch: int, T: int, todo: np.ndarray,
                  steps_left: int) -> tuple[dict, list[dict]]:
@@ -149,17 +201,21 @@ class WorkerCore:
         ep_slots, ep_indices, ep_returns, ep_lengths, episodes = [], [], [], [], []
         bounds = np.cumsum([0] + [int(g.active.sum()) for g in groups])
         policy_s = sim_s = 0.0
+        clock = time.perf_counter
+        started = clock()
         for t in range(T):
-            t0 = time.perf_counter()
+            t0 = clock()
             obs = np.concatenate([g.obs[g.active] for g in groups])
             actions, logprobs, values = self._act(order, obs, designs_norm, noise[t])
-            t1 = time.perf_counter()
+            policy_s += clock() - t0
             buf["obs"][t], buf["actions"][t], buf["logprobs"][t], buf["values"][t] = obs, actions, logprobs, values
             finals = []
             for g, lo, hi in zip(groups, bounds[:-1], bounds[1:]):
                 full = np.zeros((len(g.slots), act_dim))
                 full[g.active] = np.clip(actions[lo:hi], -1.0, 1.0)
+                t1 = clock()
                 g.obs, rewards, terminated, truncated, final_obs = g.sim.step(full)
+                sim_s += clock() - t1
                 buf["rewards"][t, lo:hi] = rewards[g.active]
                 buf["terminations"][t, lo:hi] = terminated[g.active]
                 buf["truncations"][t, lo:hi] = truncated[g.active]
@@ -180,13 +236,16 @@ class WorkerCore:
                 g.episode_return[ended] = 0.0
                 g.episode_length[ended] = 0
                 g.reported[ended] = steps_left - (t + 1) >= self.case.episode_steps
-            t2 = time.perf_counter()
-            policy_s, sim_s = policy_s + (t1 - t0), sim_s + (t2 - t1)
             cut = buf["truncations"][t] & ~buf["terminations"][t]
             if cut.any():  # time limit: bootstrap from where the episode would have continued
+                t0 = clock()
                 buf["bootstrap_values"][t, cut] = self._value(order, np.concatenate(finals), designs_norm)[cut]
+                policy_s += clock() - t0
+        t0 = clock()
         last_obs = np.concatenate([g.obs[g.active] for g in groups])
         last_values = self._value(order, last_obs, designs_norm).astype(np.float32)
+        policy_s += clock() - t0
+        self._account_rollout(groups, clock() - started, sim_s, policy_s)
         # Ship the slots in ascending order.
         perm = np.argsort(order, kind="stable")
         fragment = {name: a[:, perm] for name, a in buf.items()}
@@ -199,6 +258,19 @@ class WorkerCore:
             "sim_s": sim_s, "policy_s": policy_s,
         })
         return fragment, episodes
+
+    def _account_rollout(self, groups: list[SlotGroup], wall_s: float, sim_s: float, policy_s: float) -> None:
+        """Split a rollout's wall time into the clock's phases: the simulators' own (MuJoCo,
+        aerodynamics, resets), the rest of their steps (env), the policy and our bookkeeping."""
+        inside = {}
+        for g in groups:
+            for phase, seconds in take_sim_seconds(g.sim).items():
+                inside[phase] = inside.get(phase, 0.0) + seconds
+        for phase, seconds in inside.items():
+            self.clock.add(phase, seconds)
+        self.clock.add("env", max(0.0, sim_s - sum(inside.values())))
+        self.clock.add("policy", policy_s)
+        self.clock.add("rollout", max(0.0, wall_s - sim_s - policy_s))
 
     # Network passes are padded to all n_env slots, each at its global index: the batch then has
     # the same shape on every worker, so a slot's floats do not depend on how many workers share
@@ -224,8 +296,10 @@ class WorkerCore:
         if items is None or len(items) == 0 or self.policy_version != request["version"] \
                 or request["incarnation"] != self.incarnation:
             return None  # not ours, or our weights are not that version yet (the caller retries)
-        returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items], request["seeds"][items],
-                                            rows=items, n_rows=len(request["designs"]))
+        with self.clock.timing("eval"):
+            returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items],
+                                                request["seeds"][items], rows=items, n_rows=len(request["designs"]),
+                                                sims=self.sims)
         result = {"request": request["request"], "worker": self.worker_id, "n_items": len(items),
                   "items": items.astype(np.int32), "returns": returns, "lengths": lengths}
         self.eval_cache = {request["request"]: result}
@@ -233,9 +307,10 @@ class WorkerCore:
 
 
 def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds: np.ndarray,
-                     rows: np.ndarray | None = None, n_rows: int | None = None):
+                     rows: np.ndarray | None = None, n_rows: int | None = None, sims: SimPool | None = None):
     """One deterministic episode per (design, seed); returns (returns, lengths). With `rows`, the
-    network sees a batch of `n_rows` with these designs at those rows (see WorkerCore._pad)."""
+    network sees a batch of `n_rows` with these designs at those rows (see WorkerCore._pad).
+    With `sims`, the simulator comes from (and goes back to) that pool."""
     k = len(designs)
     rows = np.arange(k) if rows is None else rows
     n_rows = k if n_rows is None else n_rows
@@ -245,7 +320,7 @@ def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds:
         full[rows] = x
         return full
 
-    sim = case.make_batch(k, [int(s) for s in seeds])
+    sim = sims.take(k, [int(s) for s in seeds]) if sims is not None else case.make_batch(k, [int(s) for s in seeds])
     idx = np.arange(k)
     sim.set_designs(idx, designs)
     obs = sim.reset(idx)
@@ -260,4 +335,6 @@ def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds:
         running &= ~(terminated | truncated)
         if not running.any():
             break
+    if sims is not None:
+        sims.give(sim)
     return returns, lengths

@@ -16,7 +16,6 @@ import sys
 import time
 
 import numpy as np
-import torch
 
 from common.config import RunConfig
 from services.bus import Bus, Event
@@ -84,15 +83,17 @@ class WorkerService:
             if outputs is not None or self.pending_round["incarnation"] != self.core.incarnation \
                     or self.pending_round["version"] < self.core.policy_version:
                 self.pending_round = None  # done, or superseded
-            for fragment, episodes in outputs or []:
-                for ep in episodes:  # for monitors; the learner gets them inside the fragment
-                    self.bus.put(keys.episode(self.worker_id), "episode", ep, droppable=True)
-                self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
+            with self.core.clock.timing("send"):
+                for fragment, episodes in outputs or []:
+                    for ep in episodes:  # for monitors; the learner gets them inside the fragment
+                        self.bus.put(keys.episode(self.worker_id), "episode", ep, droppable=True)
+                    self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
         if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
             request, self.pending_eval = self.pending_eval, None
             result = self.core.handle_eval(request)
             if result is not None:
-                self.bus.put(keys.eval_result(self.worker_id), "eval_result", result)
+                with self.core.clock.timing("send"):
+                    self.bus.put(keys.eval_result(self.worker_id), "eval_result", result)
 
     def run(self) -> int:
         while self.exit_code is None:
@@ -128,7 +129,6 @@ def main(argv: list[str] | None = None) -> None:
         check_chunk(worker_id, "worker id")
     except ValueError as exc:
         sys.exit(f"error: {exc}")
-    torch.set_num_threads(1)
     np.seterr(all="ignore")  # unstable designs overflow before the divergence check ends them
     bus = open_bus(args)
     try:

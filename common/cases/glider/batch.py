@@ -15,6 +15,7 @@ use the flight-mechanics North-East-Down / forward-right-down convention (Beard 
 from __future__ import annotations
 
 import math
+import time
 from typing import Sequence
 
 import mujoco
@@ -24,6 +25,7 @@ from common.cases.glider import kernel, mission, thermals
 from common.cases.glider.aero import SectionLoads, flow_angles
 from common.cases.glider.layout import GliderLayout, glider_layout
 from common.cases.glider.mjcf import glider_xml
+from common.cases.glider.model_fields import DesignFields
 from common.cases.glider.params import GliderParams
 from common.cases.glider.polar import SectionPolar, wrap_angle
 from common.cases.glider.space import GLIDER_DESIGN_SPACE, check_designs
@@ -94,8 +96,8 @@ class ThermalGliderBatch(SlotBatch):
 
     Shared case interface (see common.cases.BatchedSim):
       obs_dim 16, act_dim 2, design_space {S_ref m^2, AR}, episode_steps
-      set_designs(slots, designs)  physical [S_ref, AR], (len(slots), 2); the model is rebuilt
-                                   before the next step, carrying every glider's state over
+      set_designs(slots, designs)  physical [S_ref, AR], (len(slots), 2); written into the model
+                                   before the next reset or step, every glider's state kept
       reset(slots) -> obs          (len(slots), 16) float32
       step(actions) -> obs, rewards, terminated, truncated, final_obs
       reseed(slots, seeds)
@@ -112,6 +114,10 @@ class ThermalGliderBatch(SlotBatch):
     obs_dim = N_OBS
     act_dim = 2
     design_space: DesignSpace = GLIDER_DESIGN_SPACE
+    # Reseeding every slot and setting every slot's design before a reset leaves the batch as a
+    # fresh one with those seeds and designs would be (rollout_worker.core.SimPool relies on it):
+    # reset redraws every slot's mission and state, and the model's designs are written in place.
+    reusable = True
 
     def __init__(self, n_slots: int, seeds: Sequence[int] | None = None, params: GliderParams | None = None,
                  compiled: bool = True):
@@ -144,6 +150,9 @@ class ThermalGliderBatch(SlotBatch):
         low, high = observation_bounds(p)
         self._obs_low, self._obs_high = low.astype(np.float32), high.astype(np.float32)
         self.broken_count = 0  # gliders parked because they came apart (for diagnostics)
+        # Seconds in MuJoCo, in the aerodynamics and in resets (common.timeline.SIM_PHASES).
+        self.phase_seconds = {"mujoco": 0.0, "aero": 0.0, "reset": 0.0}
+        self.design_seconds = 0.0  # compiling the model and writing designs into it
 
     # -- configuration -----------------------------------------------------
 
@@ -156,57 +165,55 @@ class ThermalGliderBatch(SlotBatch):
         self._designs_changed = True
 
     def _ensure_model(self) -> None:
+        """Bring the model up to the slots' designs before a reset or step: compile it from MJCF
+        the first time, and afterwards write the new designs into it in place (model_fields;
+        every glider's state is kept). Raises ValueError naming the slot and the field for a
+        layout the model must not hold; the model then keeps its designs and never steps."""
         if self.model is not None and not self._designs_changed:
             return
-        self._designs_changed = False
         if self.model is not None and np.array_equal(self._model_designs, self.designs, equal_nan=True):
+            self._designs_changed = False
             return
+        t0 = time.perf_counter()
+        layouts = [L if L is not None else glider_layout(0.2, 10.0, self.params) for L in self.layouts]
+        if self.model is None:
+            self._build_model(layouts)
+        else:
+            self._fields.write(self.data, layouts)
+            mujoco.mj_forward(self.model, self.data)
+        self._section_tables(layouts)
+        self._model_designs = self.designs.copy()
+        self._designs_changed = False
+        self.design_seconds += time.perf_counter() - t0
+
+    def _build_model(self, layouts: list[GliderLayout]) -> None:
+        """Compile the batch's MjModel once, and make its data and the views into it."""
         p, n = self.params, self.n_slots
-        old = None
-        if self.data is not None:
-            old = (self.data.qpos.copy(), self.data.qvel.copy(), self.data.time)
-        layouts = [L if L is not None else glider_layout(0.2, 10.0, p) for L in self.layouts]
         self.model = mujoco.MjModel.from_xml_string(glider_xml(layouts, p))
         self.data = mujoco.MjData(self.model)
-        self._model_designs = self.designs.copy()
+        self._fields = DesignFields(self.model, n, p)
         m, d, ns = self.model, self.data, 2 * p.n_sections
         self._per_glider = pg = 1 + ns  # bodies per glider
         assert m.nbody == 1 + n * pg and m.nq == n * (7 + 2 * ns) and m.nv == n * (6 + 2 * ns)
         self._nq, self._nv = 7 + 2 * ns, 6 + 2 * ns
-        # Per-section constants, shape (n, 2 n_sections): port sections then starboard ones.
-        arr = lambda f: np.array([[f(L)] * ns for L in layouts])  # noqa: E731
-        self._area = arr(lambda L: L.section_area).ravel()
-        side = np.r_[np.ones(p.n_sections), -np.ones(p.n_sections)]
-        self._r_ac_x = arr(lambda L: L.x_ac_local)  # aerodynamic centre in the section frame, m
-        self._r_ac_y = arr(lambda L: L.b_bar / 2) * side  # (its z is 0)
         self._spring_ref = np.zeros(2 * ns)  # hinge qpos of the undeformed wing (bend, twist per section)
         self._spring_ref[0] = p.dihedral
         self._spring_ref[1] = -p.incidence
         self._spring_ref[2 * p.n_sections] = -p.dihedral
         self._spring_ref[2 * p.n_sections + 1] = -p.incidence
-        # The loads see sections as (n, 2, n_sections) so an elevon angle (n, 2, 1) broadcasts.
-        shape = (n, 2, p.n_sections)
-        self._loads = SectionLoads(self._area.reshape(shape), arr(lambda L: L.chord).reshape(shape),
-                                   arr(lambda L: L.x_ac_local - L.x_cg_local).reshape(shape), p.aerofoil,
-                                   p.rho_air, SectionPolar(p.aerofoil, arr(lambda L: L.aspect_ratio).ravel()),
-                                   p.quasi_steady_pitch)
-        self._loads_out = self._loads.load.reshape(3, n, ns)  # body (F_x, M_y, F_z)
-        # The compiled kernels' tables and buffers (kernel.py).
-        self._aero_table = kernel.aero_table(p.aerofoil, p.rho_air, p.quasi_steady_pitch, self._loads.polar)
-        self._sec_table = kernel.section_table(self._r_ac_x, self._r_ac_y, self._area, arr(lambda L: L.chord),
-                                               arr(lambda L: L.x_ac_local - L.x_cg_local), self._loads.polar)
         self._wind = np.zeros((n, ns))
         self._alpha_e = np.zeros((n, ns))
         # Views of MuJoCo's per-body arrays restricted to the wing sections, component-major
         # (k, n, 2 n_sections); they stay valid as long as self.data does.
-        sec = lambda a: a[1:].reshape(n, pg, a.shape[1])[:, 1:, :]  # noqa: E731
-        self._mj_xmat = sec(d.xmat).transpose(2, 0, 1)
-        self._mj_xpos = sec(d.xpos).transpose(2, 0, 1)
+        def sections(a):
+            return a[1:].reshape(n, pg, a.shape[1])[:, 1:, :]
+        self._mj_xmat = sections(d.xmat).transpose(2, 0, 1)
+        self._mj_xpos = sections(d.xpos).transpose(2, 0, 1)
         # cvel = [omega, v] (spatial velocity about the subtree centre of mass of the glider's
         # root body), as [a, j] with j = 0 the linear and j = 1 the angular velocity.
-        self._mj_cvel = sec(d.cvel).reshape(n, ns, 2, 3).transpose(3, 2, 0, 1)[:, ::-1]
+        self._mj_cvel = sections(d.cvel).reshape(n, ns, 2, 3).transpose(3, 2, 0, 1)[:, ::-1]
         self._mj_com = d.subtree_com[1::pg].T[:, :, None]  # each glider's (3, n, 1)
-        xfrc = sec(d.xfrc_applied).transpose(2, 0, 1)
+        xfrc = sections(d.xfrc_applied).transpose(2, 0, 1)
         self._mj_force, self._mj_torque = xfrc[:3], xfrc[3:]
         self._qpos_view = d.qpos.reshape(n, self._nq)
         self._qvel_view = d.qvel.reshape(n, self._nv)
@@ -222,14 +229,33 @@ class ThermalGliderBatch(SlotBatch):
         # is (u, q, w): the body x velocity, the body y rate and the body z velocity.
         self._y = np.empty((5, 3) + N)
         self._body = np.empty((3,) + N)
-        # The loads' inputs: (u, w) and q.
-        self._uw, self._q = self._body[0::2].reshape((2,) + shape), self._body[1].reshape(shape)
         self._tmp3, self._tmp3b = np.empty((3,) + N), np.empty((3,) + N)
         self._move = np.empty((n, 2))
-        if old is not None:
-            self.data.qpos[:], self.data.qvel[:] = old[0], old[1]
-            self.data.time = old[2]
         mujoco.mj_forward(self.model, self.data)
+
+    def _section_tables(self, layouts: list[GliderLayout]) -> None:
+        """The per-section constants of the loads (numpy reference and kernels) for layouts."""
+        p, n, ns = self.params, self.n_slots, 2 * self.params.n_sections
+
+        def per_section(attr: str) -> np.ndarray:  # (n, 2 n_sections): port sections, then starboard
+            return np.repeat(np.array([getattr(L, attr) for L in layouts], dtype=np.float64)[:, None], ns, axis=1)
+
+        side = np.r_[np.ones(p.n_sections), -np.ones(p.n_sections)]
+        self._area = per_section("section_area").ravel()
+        self._r_ac_x = per_section("x_ac_local")  # aerodynamic centre in the section frame, m
+        self._r_ac_y = per_section("b_bar") / 2 * side  # (its z is 0)
+        chord = per_section("chord")
+        ac_ahead = per_section("x_ac_local") - per_section("x_cg_local")
+        # The loads see sections as (n, 2, n_sections) so an elevon angle (n, 2, 1) broadcasts.
+        shape = (n, 2, p.n_sections)
+        polar = SectionPolar(p.aerofoil, per_section("aspect_ratio").ravel())
+        self._loads = SectionLoads(self._area.reshape(shape), chord.reshape(shape), ac_ahead.reshape(shape),
+                                   p.aerofoil, p.rho_air, polar, p.quasi_steady_pitch)
+        self._loads_out = self._loads.load.reshape(3, n, ns)  # body (F_x, M_y, F_z)
+        self._uw, self._q = self._body[0::2].reshape((2,) + shape), self._body[1].reshape(shape)
+        # The compiled kernels' tables (kernel.py).
+        self._aero_table = kernel.aero_table(p.aerofoil, p.rho_air, p.quasi_steady_pitch, polar)
+        self._sec_table = kernel.section_table(self._r_ac_x, self._r_ac_y, self._area, chord, ac_ahead, polar)
 
     # -- views into MuJoCo's arrays ----------------------------------------
 
@@ -346,7 +372,19 @@ class ThermalGliderBatch(SlotBatch):
         self._ensure_model()
         return self._reset(slots)
 
-    def _reset(self, slots: np.ndarray) -> np.ndarray:
+    def _reset(self, slots: np.ndarray, forward: bool = True) -> np.ndarray:
+        t0 = time.perf_counter()
+        try:
+            return self._start_missions(slots, forward)
+        finally:
+            self.phase_seconds["reset"] += time.perf_counter() - t0
+
+    def _start_missions(self, slots: np.ndarray, forward: bool) -> np.ndarray:
+        """Draw and set the new missions of slots; their observations (len(slots), 16).
+        `forward` recomputes MuJoCo's derived quantities (body poses, ...) for the new state. An
+        auto-reset inside step skips it: the observation is read from qpos / qvel alone and the
+        next mj_step1 recomputes everything from them, so a whole-model mj_forward there (as
+        costly as a physics step) would change no number."""
         p = self.params
         n_field = thermals.draws_per_field(p)
         U = np.empty((len(slots), n_field + 3))
@@ -379,7 +417,8 @@ class ThermalGliderBatch(SlotBatch):
         self.waypoints_reached[slots] = 0
         self.episode_terms[slots] = 0.0
         self._ready[slots] = True
-        mujoco.mj_forward(self.model, self.data)
+        if forward:
+            mujoco.mj_forward(self.model, self.data)
         return self._observe()[slots]
 
     def _waypoint_geometry(self, s) -> tuple[np.ndarray, np.ndarray]:
@@ -427,21 +466,29 @@ class ThermalGliderBatch(SlotBatch):
         broken = np.zeros(self.n_slots, dtype=bool)
         wind = None
         delta, move, qvel_flat = self.delta, self._move, self._mj_qvel
+        clock = time.perf_counter  # three reads per physics step: ~0.2 us against its 10-1000 us
+        mujoco_s = aero_s = 0.0
+        t0 = clock()
         if self.compiled:  # the same loop as below with the kernels, its names bound once
             xmat, xpos, cvel, com, xfrc = d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied
             ns, sec, aero, wind, alpha_e = p.n_sections, self._sec_table, self._aero_table, self._wind, self._alpha_e
             step1, step2, loads, within = mujoco.mj_step1, mujoco.mj_step2, kernel.apply_section_loads, kernel.within
             for k in range(p.control_substeps):
                 step1(m, d)
+                t1 = clock()
                 if k == 0:
                     self._section_wind_compiled()  # into wind
                 loads(xmat, xpos, cvel, com, xfrc, ns, sec, aero, command, max_move, delta, wind, alpha_e)
+                t2 = clock()
                 step2(m, d)
                 if not within(qvel_flat, _MAX_DOF_SPEED):
                     self._park_broken(broken)
+                t3 = clock()
+                mujoco_s, aero_s, t0 = mujoco_s + (t1 - t0) + (t3 - t2), aero_s + (t2 - t1), t3
         else:
             for _ in range(p.control_substeps):
                 mujoco.mj_step1(m, d)
+                t1 = clock()
                 p_ac = self._section_kinematics()
                 if wind is None:
                     wind = self._section_wind(p_ac)
@@ -450,9 +497,14 @@ class ThermalGliderBatch(SlotBatch):
                 np.minimum(move, max_move, out=move)
                 delta += move
                 alpha_e = self._apply_loads(wind, have_kinematics=True)
+                t2 = clock()
                 mujoco.mj_step2(m, d)
                 if not kernel.within(qvel_flat, _MAX_DOF_SPEED):
                     self._park_broken(broken)
+                t3 = clock()
+                mujoco_s, aero_s, t0 = mujoco_s + (t1 - t0) + (t3 - t2), aero_s + (t2 - t1), t3
+        self.phase_seconds["mujoco"] += mujoco_s
+        self.phase_seconds["aero"] += aero_s
         if int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) != warnings_before:
             raise RuntimeError("MuJoCo found the simulation unstable and reset the whole batch; "
                                "reduce GliderParams.dt or mode_hz_max")
@@ -520,5 +572,5 @@ class ThermalGliderBatch(SlotBatch):
             self.final_episode_terms[rows] = self.episode_terms[rows]
             self.final_waypoints[rows] = self.waypoints_reached[rows]
             self.final_outcome[rows] = np.where(crash[rows], "crash", np.where(stall[rows], "stall", "time"))
-            obs[rows] = self._reset(rows)
+            obs[rows] = self._reset(rows, forward=False)
         return obs, rewards, terminated, truncated, final_obs

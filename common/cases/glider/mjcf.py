@@ -19,6 +19,7 @@ from common.cases.glider.params import GliderParams
 # what a step was measured to use (data.maxuse_arena: 2.6 KB at 1 glider, 353 KB at 128).
 ARENA_BASE_BYTES = 1 << 20
 ARENA_BYTES_PER_GLIDER = 1 << 16
+FUSELAGE_RADIUS = 0.01  # m, of the (visual) fuselage capsule
 
 
 def _f(x: float) -> str:
@@ -71,7 +72,7 @@ def glider_xml(layouts: Sequence[GliderLayout], params: GliderParams, spacing: f
         out.append('<freejoint/>')
         out.append(f'<inertial pos="{_f(-p.nose_arm)} 0 0" mass="{_f(p.fuselage_mass)}" '
                    f'diaginertia="{_f(fx)} {_f(fy)} {_f(fz)}"/>')
-        out.append(f'<geom type="capsule" fromto="0 0 0 {_f(L.root_x - L.chord)} 0 0" size="0.01" '
+        out.append(f'<geom type="capsule" fromto="0 0 0 {_f(L.root_x - L.chord)} 0 0" size="{_f(FUSELAGE_RADIUS)}" '
                    f'rgba="0.2 0.2 0.25 1"/>')
         for side, sign in (("p", 1), ("s", -1)):
             for j in range(p.n_sections):
