@@ -30,6 +30,7 @@ from services.runtime import (
 )
 
 log = logging.getLogger("coaegis.learner")
+STOP_GRACE_S = 2.0  # the longest the learner waits for its peers to leave after the stop
 
 
 class LearnerService:
@@ -203,11 +204,25 @@ class LearnerService:
             }
             atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
             self.bus.put(keys.control, "control", {"command": "stop", "reason": "run finished"})
-            time.sleep(0.5)  # let the stop reach everyone before our liveliness token goes
+            self.wait_for_peers_to_leave(STOP_GRACE_S)
             return summary
         finally:
             recorder.close()
             timeline.close()
+
+    def wait_for_peers_to_leave(self, grace_s: float) -> None:
+        """After the stop: until every worker's and the optimiser's liveliness token is gone
+        (they have the stop and are leaving), at most grace_s, so that our own token does not
+        vanish first and make a peer that has not seen the stop yet wait for a lost learner."""
+        deadline = time.monotonic() + grace_s
+        while (self.workers or self.optimiser_alive) and time.monotonic() < deadline:
+            event = self.bus.next_event(timeout=0.02)
+            if event is None or event.type != "live" or event.alive:
+                continue
+            if event.kind == "worker":  # leaving as told: nothing to log or reassign
+                self.workers.discard(self.bus.keys.worker_from_key(event.key))
+            elif event.kind == "optimiser":
+                self.optimiser_alive = False
 
     def wait_for_worker(self) -> None:
         deadline, last_note = time.monotonic() + self.config.peer_wait_s, 0.0
