@@ -1,0 +1,253 @@
+"""A design's glide polar from the model the env flies: trimmed glides in still air.
+
+A trim is a steady, symmetric, wings-level glide with both elevons at one setting: the
+state (airspeed components, pitch attitude and every wing joint's deflection) at which the
+MuJoCo model with its strip-theory loads has no acceleration at all. It is found by Newton's
+method on the model's own accelerations (mj_forward with the loads of `kernel`, the same
+functions the env steps with), every setting of a sweep one glider of one batched model. A
+trim exists whether or not it is stable: without induced drag this wing's phugoid is lightly
+damped and, at low speed, unstable, so a hands-off flight would not settle where a pilot holds
+it. From the trims of a sweep of settings:
+
+  stall speed      the airspeed of the trim whose sections' mean effective angle reaches the
+                   stall angle, m/s (interpolated between the two trims around it)
+  best glide       the trim of the largest glide ratio below the stall: airspeed m/s, ratio -
+  minimum sink     the trim of the smallest sink rate below the stall: rate and airspeed, m/s
+
+A setting whose Newton iteration does not converge is no trim: it is reported with the reason
+and left out of the derived numbers, never used as one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from common.cases.glider import kernel
+from common.cases.glider.batch import ThermalGliderBatch
+from common.cases.glider.layout import glider_layout
+from common.cases.glider.params import GliderParams
+from common.cases.glider.space import check_designs
+
+@dataclass(frozen=True)
+class GlideTrim:
+    """One elevon setting's hands-off glide in still air; speeds m/s, angles rad."""
+
+    elevon: float  # both elevons, rad (trailing edge down positive)
+    airspeed: float | None
+    sink_rate: float | None  # positive downwards
+    glide_ratio: float | None  # horizontal speed / sink rate
+    alpha_e: float | None  # mean effective angle of the wing sections
+    tip_deflection: float | None  # m, the port tip's rise against the undeformed wing (body axes)
+    tip_twist: float | None  # rad, nose up positive, the tip chord against the undeformed wing's
+    effective_dihedral: float | None  # rad, of the line from the root to the tip (built in: params.dihedral)
+    failure: str | None  # why there is no trim (then the numbers above are None)
+
+
+@dataclass(frozen=True)
+class GlidePolar:
+    s_ref: float
+    aspect_ratio: float
+    mass: float  # kg
+    wing_loading: float  # N/m^2
+    trims: tuple[GlideTrim, ...]
+    stall_speed: float | None
+    stall_note: str
+    best_glide_speed: float | None
+    best_glide_ratio: float | None
+    min_sink_rate: float | None
+    min_sink_speed: float | None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def trim_guess(cl: np.ndarray, params: GliderParams) -> np.ndarray:
+    """The elevon angle (rad) that trims a rigid flying wing at lift coefficient cl: pitching
+    moment about the centre of mass cm0 + cm_delta delta - static_margin cl = 0. Only where to
+    look: the trims themselves are flown."""
+    af = params.aerofoil
+    return (np.asarray(cl, float) * params.static_margin - af.cm0) / af.cm_delta
+
+
+class _TrimModel:
+    """n gliders of one batched model held in symmetric flight along +x, as functions of the trim
+    unknowns x (n, 3 + J): world velocity (v_x, v_z) m/s, pitch attitude theta rad (nose up) and
+    the J wing joint angles rad; residuals (n, 3 + J): the accelerations of v_x, v_z and the pitch
+    rate and of every joint (m/s^2, rad/s^2)."""
+
+    def __init__(self, s_ref: float, aspect_ratio: float, elevons: np.ndarray, params: GliderParams,
+                 target_alpha_e: float | None = None):
+        n = elevons.size
+        # With a target, the elevon setting is one more unknown (the last of x, rad) and the
+        # sections' mean effective angle minus the target one more residual (rad).
+        self.target = target_alpha_e
+        self.n, self.params = n, params
+        self.b = b = ThermalGliderBatch(n, seeds=list(range(n)), params=params)
+        b.set_designs(np.arange(n), np.tile([s_ref, aspect_ratio], (n, 1)))
+        b.reset(np.arange(n))
+        self.command = np.repeat(elevons[:, None], 2, axis=1)
+        self.n_joints = b._nq - 7
+        self.wind = np.zeros((n, 2 * params.n_sections))
+        self.alpha_e = np.zeros((n, 2 * params.n_sections))
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        b, d, m = self.b, self.b.data, self.b.model
+        qpos, qvel = b._qpos(), b._qvel()
+        qpos[:, 0:3] = (0.0, 0.0, 1000.0)
+        theta = x[:, 2]
+        qpos[:, 3], qpos[:, 4], qpos[:, 5], qpos[:, 6] = np.cos(-theta / 2), 0.0, np.sin(-theta / 2), 0.0
+        qpos[:, 7:] = x[:, 3:3 + self.n_joints]
+        if self.target is not None:
+            self.command[:] = x[:, -1:]
+        qvel[:] = 0.0
+        qvel[:, 0], qvel[:, 2] = x[:, 0], x[:, 1]
+        mujoco.mj_forward(m, d)  # the kinematics the loads read
+        kernel.apply_section_loads(d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied, self.params.n_sections,
+                                   b._sec_table, b._aero_table, self.command, 1.0e9, b.delta, self.wind,
+                                   self.alpha_e)
+        mujoco.mj_forward(m, d)  # the accelerations under those loads
+        qacc = d.qacc.reshape(self.n, -1)
+        # free joint: linear acceleration in world axes, angular in body axes (FLU: y is left,
+        # a nose-up pitch acceleration is negative about it)
+        r = [qacc[:, [0, 2]], -qacc[:, [4]], qacc[:, 6:]]
+        if self.target is not None:
+            r.append(self.alpha_e.mean(axis=1, keepdims=True) - self.target)
+        return np.concatenate(r, axis=1)
+
+    def wing_shape(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tip deflection m, tip twist rad, effective dihedral rad) of the port wing at states x,
+        in each glider's body axes, the first two against the same wing at its springs' rest."""
+        def tip(joints):
+            b, d, p = self.b, self.b.data, self.params
+            y = x.copy()
+            y[:, 3:3 + self.n_joints] = joints
+            self.residual(y)
+            pg = 1 + 2 * p.n_sections
+            first = pg * np.arange(self.n)
+            body, root, tip = 1 + first, 2 + first, 1 + p.n_sections + first  # fuselage, port root, port tip
+            R = d.xmat[body].reshape(-1, 3, 3)  # world from body
+            R_tip = d.xmat[tip].reshape(-1, 3, 3)
+            half = np.array([L.b_bar for L in b.layouts])[:, None]
+            end = d.xpos[tip] + R_tip[:, :, 1] * half  # the tip section's outboard end, on the flexural axis
+            rel = np.einsum("nji,nj->ni", R, end - d.xpos[root])  # body axes, from the root joint
+            chord = np.einsum("nji,nj->ni", R, R_tip[:, :, 0])  # the tip chord's direction, body axes
+            return rel, np.arctan2(chord[:, 2], chord[:, 0])
+        rel, pitch = tip(x[:, 3:3 + self.n_joints])
+        rest, pitch_rest = tip(np.broadcast_to(self.b._spring_ref, (self.n, self.n_joints)))
+        self.residual(x)
+        return rel[:, 2] - rest[:, 2], pitch - pitch_rest, np.arctan2(rel[:, 2], rel[:, 1])
+
+    def initial(self, s_ref: float, mass: float) -> np.ndarray:
+        """A start near the trim: the speed that holds the weight at the lift the setting trims a
+        rigid wing at, a shallow glide, the pitch of that lift coefficient's angle."""
+        p, af = self.params, self.params.aerofoil
+        cl = np.clip((af.cm0 + af.cm_delta * self.command[:, 0]) / p.static_margin, 0.05, af.cl_stall)
+        v = np.sqrt(2 * mass * p.gravity / (p.rho_air * s_ref * cl))
+        gamma = 0.05
+        alpha = (cl - af.cl0) / af.cl_alpha - self.command[:, 0] * af.cl_delta / af.cl_alpha
+        x = np.zeros((self.n, 3 + self.n_joints + (self.target is not None)))
+        x[:, 0], x[:, 1], x[:, 2] = v * math.cos(gamma), -v * math.sin(gamma), alpha - gamma
+        x[:, 3:3 + self.n_joints] = self.b._spring_ref
+        if self.target is not None:
+            x[:, -1] = self.command[:, 0]
+        return x
+
+
+def solve_trims(model: _TrimModel, x: np.ndarray, tol: float = 1e-9, max_iter: int = 40):
+    """Newton's method with a finite-difference Jacobian, every glider at once (their Jacobians
+    are independent blocks); steps are shortened to at most 1 m/s and 0.05 rad. Returns (x, the
+    largest residual per glider)."""
+    k = x.shape[1]
+    r = model.residual(x)
+    for _ in range(max_iter):
+        worst = np.abs(r).max(axis=1)
+        if (worst < tol).all():
+            break
+        J = np.empty((model.n, k, k))
+        h = 1e-7 * np.maximum(np.abs(x), 1e-2)
+        for j in range(k):
+            xp = x.copy()
+            xp[:, j] += h[:, j]
+            J[:, :, j] = (model.residual(xp) - r) / h[:, j:j + 1]
+        step = np.zeros_like(x)
+        for i in np.flatnonzero(worst >= tol):
+            try:
+                step[i] = np.linalg.solve(J[i], -r[i])
+            except np.linalg.LinAlgError:
+                pass  # a singular Jacobian: this glider stays where it is and is reported unconverged
+        limit = np.r_[1.0, 1.0, np.full(k - 2, 0.05)]
+        shrink = np.minimum(1.0, (limit / np.maximum(np.abs(step), 1e-300)).min(axis=1))
+        x = x + step * shrink[:, None]
+        r = model.residual(x)
+    return x, np.abs(r).max(axis=1)
+
+
+def glide_polar(s_ref: float, aspect_ratio: float, params: GliderParams | None = None,
+                elevons: np.ndarray | None = None, tol: float = 1e-8, n_settings: int = 60) -> GlidePolar:
+    """The glide polar of design (s_ref m^2, aspect_ratio) over the elevon settings `elevons`
+    (rad; default: n_settings evenly from the one trim_guess puts at lift coefficient 0.05 to
+    that of the trim at the stall angle). Raises ValueError naming the parameter for a design
+    outside the design space or settings beyond the elevons' travel."""
+    p = params if params is not None else GliderParams()
+    check_designs([[s_ref, aspect_ratio]])
+    layout = glider_layout(s_ref, aspect_ratio, p)
+    stall_speed, stall_note, stall_elevon = _stall_trim(s_ref, aspect_ratio, layout.total_mass, p, tol)
+    if elevons is None:  # from lift coefficient ~0.05 to the stall trim (or, without one, the travel)
+        lo = float(np.clip(trim_guess(0.05, p), -p.elevon_max, p.elevon_max))
+        hi = stall_elevon if stall_elevon is not None else -p.elevon_max
+        elevons = np.linspace(lo, hi, n_settings)
+    elevons = np.asarray(elevons, float)
+    if elevons.ndim != 1 or elevons.size < 1 or np.any(np.abs(elevons) > p.elevon_max + 1e-12):
+        raise ValueError(f"elevons: settings within +-elevon_max = {p.elevon_max:.4f} rad, got {elevons!r}")
+    model = _TrimModel(s_ref, aspect_ratio, elevons, p)
+    x, worst = solve_trims(model, model.initial(s_ref, layout.total_mass), tol=tol)
+    deflection, twist, dihedral = model.wing_shape(x)
+    alpha_e = model.alpha_e.mean(axis=1)  # (wing_shape leaves the model at the solution)
+    trims = []
+    for i in range(elevons.size):
+        vx, vz = x[i, 0], x[i, 1]
+        if not worst[i] < tol * 100:
+            trims.append(GlideTrim(float(elevons[i]), *[None] * 7,
+                                   f"no trim: the model's accelerations stay at {worst[i]:.2g} after Newton's method"))
+        elif not (vx > 0 and vz < 0):
+            trims.append(GlideTrim(float(elevons[i]), *[None] * 7,
+                                   "no glide: the equilibrium found does not descend forwards"))
+        else:
+            trims.append(GlideTrim(float(elevons[i]), float(math.hypot(vx, vz)), float(-vz), float(vx / -vz),
+                                   float(alpha_e[i]), float(deflection[i]), float(twist[i]), float(dihedral[i]),
+                                   None))
+    stall = p.aerofoil.alpha_stall
+    ok = [t for t in trims if t.failure is None]
+    below = [t for t in ok if t.alpha_e <= stall]
+    best = max(below, key=lambda t: t.glide_ratio) if below else None
+    least = min(below, key=lambda t: t.sink_rate) if below else None
+    note = stall_note
+    return GlidePolar(
+        s_ref=float(s_ref), aspect_ratio=float(aspect_ratio), mass=layout.total_mass,
+        wing_loading=layout.total_mass * p.gravity / s_ref, trims=tuple(trims), stall_speed=stall_speed,
+        stall_note=note, best_glide_speed=best.airspeed if best else None,
+        best_glide_ratio=best.glide_ratio if best else None, min_sink_rate=least.sink_rate if least else None,
+        min_sink_speed=least.airspeed if least else None)
+
+
+def _stall_trim(s_ref: float, aspect_ratio: float, mass: float, p: GliderParams,
+                tol: float) -> tuple[float | None, str, float | None]:
+    """(airspeed m/s, note, elevon setting rad) of the trim whose sections' mean effective angle
+    is the stall angle, the elevon setting solved for with the rest of the state; (None, why,
+    None) without one."""
+    guess = float(np.clip(trim_guess(p.aerofoil.cl_stall, p), -p.elevon_max, p.elevon_max))
+    model = _TrimModel(s_ref, aspect_ratio, np.array([guess]), p, target_alpha_e=p.aerofoil.alpha_stall)
+    x, worst = solve_trims(model, model.initial(s_ref, mass), tol=tol)
+    elevon = float(x[0, -1])
+    if not worst[0] < tol * 100:
+        return None, f"no trim at the stall angle: the model's accelerations stay at {worst[0]:.2g}", None
+    if abs(elevon) > p.elevon_max:
+        return None, (f"the elevons cannot hold the stall angle: it needs {math.degrees(elevon):.1f} deg, "
+                      f"beyond their {math.degrees(p.elevon_max):.0f} deg"), None
+    return (float(math.hypot(x[0, 0], x[0, 1])), f"the trim at the stall angle, elevons {math.degrees(elevon):.2f} deg",
+            elevon)
