@@ -18,7 +18,7 @@ import pytest
 
 from common.cases.glider import GliderParams, Material
 from common.cases.glider.layout import glider_layout
-from common.cases.glider.performance import glide_polar
+from common.cases.glider.performance import glide_polar, roll_mode
 from common.cases.glider.polar import section_coefficients
 
 RIGID_FLAT = dataclasses.replace(GliderParams(), dihedral=0.0,
@@ -95,3 +95,26 @@ def test_bad_input_is_refused_by_name():
         glide_polar(0.24, 99.0)
     with pytest.raises(ValueError, match="elevons"):
         glide_polar(*FEATHER, elevons=np.array([1.0]))
+
+
+def test_the_roll_mode_of_a_flat_wing_is_its_inertia_over_the_strip_theory_roll_damping():
+    stiff = Material(youngs_modulus=2.0e11, shear_modulus=1.0e10)
+    p = dataclasses.replace(GliderParams(), dihedral=0.0, material=stiff)
+    layout, n = glider_layout(*FEATHER, p), p.n_sections
+    mode = roll_mode(*FEATHER, p, elevon=math.radians(-2.5))
+    assert mode.roll_share > 0.95  # a roll of the whole glider, not a wing mode
+    # Strips at y_i = (i + 1/2) b_bar see alpha = p y / V: L_p = 1/2 rho V c cl_a b_bar^3 n (4 n^2 - 1) / 6
+    # over both sides (tests/test_glider_model.py); the closed form leaves out the drag's part (~0.5 %).
+    strip = (0.5 * p.rho_air * mode.airspeed * layout.chord * p.aerofoil.cl_alpha * layout.b_bar**3
+             * n * (4 * n * n - 1) / 6)
+    assert mode.roll_damping == pytest.approx(strip, rel=1e-2)
+    assert mode.time_constant == pytest.approx(mode.roll_inertia / strip, rel=1e-2)
+    # the inertia is the glider's: its sections' about the roll axis and the fuselage's
+    ixx = 2 * n * layout.section_inertia[0] + sum(layout.section_mass * ((i + 0.5) * layout.b_bar) ** 2 * 2
+                                                  for i in range(n)) + p.fuselage_inertia[0]
+    assert mode.roll_inertia == pytest.approx(ixx, rel=1e-3)
+    # A differential delta adds cl_delta delta on one side and takes it from the other: L_delta =
+    # 1/2 rho V^2 c cl_delta b_bar^2 n^2, so the one-axis steady rate is L_delta / L_p per radian.
+    af = p.aerofoil
+    rate = 6 * mode.airspeed * af.cl_delta * n / (af.cl_alpha * layout.b_bar * (4 * n * n - 1))
+    assert mode.roll_rate_per_elevon == pytest.approx(rate, rel=1e-2)

@@ -14,6 +14,10 @@ it. From the trims of a sweep of settings:
   best glide       the trim of the largest glide ratio below the stall: airspeed m/s, ratio -
   minimum sink     the trim of the smallest sink rate below the stall: rate and airspeed, m/s
 
+and, at the best-glide trim, the roll mode: the real eigenvalue of the model linearised about the
+trim (all its degrees of freedom, the loads included) whose motion is most a roll, its time
+constant and the roll damping L_p it implies (`roll_mode`).
+
 A setting whose Newton iteration does not converge is no trim: it is reported with the reason
 and left out of the derived numbers, never used as one.
 """
@@ -251,3 +255,111 @@ def _stall_trim(s_ref: float, aspect_ratio: float, mass: float, p: GliderParams,
                       f"beyond their {math.degrees(p.elevon_max):.0f} deg"), None
     return (float(math.hypot(x[0, 0], x[0, 1])), f"the trim at the stall angle, elevons {math.degrees(elevon):.2f} deg",
             elevon)
+
+
+@dataclass(frozen=True)
+class RollMode:
+    """The roll mode of the glide trimmed at `elevon` (rad), from the model's linearisation."""
+
+    elevon: float
+    airspeed: float  # m/s
+    eigenvalue: float  # 1/s, real and negative for a subsiding roll
+    time_constant: float  # s, -1 / eigenvalue
+    roll_share: float  # the roll rate's share of the mode's velocity vector (1: pure roll)
+    roll_inertia: float  # kg m^2, the glider's about its roll axis (at the nose; MuJoCo's joint-space inertia)
+    roll_damping: float  # N m s, L_p = roll_inertia / time_constant
+    roll_rate_per_elevon: float  # rad/s per rad of differential (port down, starboard up), one axis:
+    # the roll acceleration a differential gives at the trim, times the time constant
+
+
+def linearise(model: _TrimModel, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """A (2 nv, 2 nv) of glider 0's small motions about the trim x: d/dt (dq, dv) = A (dq, dv),
+    dq in MuJoCo's tangent coordinates (the free joint's rotation as a body-axes rotation vector),
+    by central differences of the model's accelerations (mj_forward with the loads)."""
+    model.residual(x)
+    b, m, d = model.b, model.b.model, model.b.data
+    nv = b._nv
+    q0, v0 = b._qpos()[0].copy(), b._qvel()[0].copy()
+
+    def qacc(dq, dv):
+        qpos = q0.copy()
+        mujoco.mj_integratePos(_one_glider_view(b), qpos, dq, 1.0)
+        b._qpos()[0], b._qvel()[0] = qpos, v0 + dv
+        mujoco.mj_forward(m, d)
+        kernel.apply_section_loads(d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied, model.params.n_sections,
+                                   b._sec_table, b._aero_table, model.command, 1.0e9, b.delta, model.wind,
+                                   model.alpha_e)
+        mujoco.mj_forward(m, d)
+        return d.qacc[:nv].copy()
+
+    A = np.zeros((2 * nv, 2 * nv))
+    A[:nv, nv:] = np.eye(nv)
+    zero = np.zeros(nv)
+    for j in range(nv):
+        e = np.zeros(nv)
+        e[j] = h
+        A[nv:, j] = (qacc(e, zero) - qacc(-e, zero)) / (2 * h)
+        A[nv:, nv + j] = (qacc(zero, e) - qacc(zero, -e)) / (2 * h)
+    model.residual(x)
+    return A
+
+
+def _roll_control(model: _TrimModel, x: np.ndarray, h: float = 1e-6) -> float:
+    """d p_dot / d delta (1/s^2 per rad) at the trim x: the roll acceleration of glider 0 per
+    radian of differential elevon (port down, starboard up), by a central difference."""
+    trim = model.command.copy()
+    rates = []
+    for sign in (1.0, -1.0):
+        model.command[:] = trim + sign * h * np.array([1.0, -1.0])
+        model.residual(x)
+        rates.append(float(model.b.data.qacc[3]))
+    model.command[:] = trim
+    model.residual(x)
+    return (rates[0] - rates[1]) / (2 * h)
+
+
+def _one_glider_view(b: ThermalGliderBatch):
+    """A model of glider 0's tree alone, for mj_integratePos on its qpos (the batch's gliders share
+    one joint layout, so the first glider's joint types are every glider's)."""
+    if getattr(b, "_single_for_integration", None) is None:
+        from common.cases.glider.mjcf import glider_xml
+
+        b._single_for_integration = mujoco.MjModel.from_xml_string(glider_xml(b.layouts[:1], b.params))
+    return b._single_for_integration
+
+
+def roll_mode(s_ref: float, aspect_ratio: float, params: GliderParams | None = None,
+              elevon: float | None = None, tol: float = 1e-8) -> RollMode | None:
+    """The roll mode of design (s_ref, aspect_ratio) in the glide trimmed at `elevon` (rad;
+    default the best-glide trim): the real eigenvalue of the linearised model whose mode is most
+    a rolling of the whole glider. None if there is no trim there."""
+    p = params if params is not None else GliderParams()
+    check_designs([[s_ref, aspect_ratio]])
+    if elevon is None:
+        polar = glide_polar(s_ref, aspect_ratio, p, tol=tol)
+        best = [t for t in polar.trims if t.failure is None and t.glide_ratio == polar.best_glide_ratio]
+        if not best:
+            return None
+        elevon = best[0].elevon
+    layout = glider_layout(s_ref, aspect_ratio, p)
+    model = _TrimModel(s_ref, aspect_ratio, np.array([float(elevon)]), p)
+    x, worst = solve_trims(model, model.initial(s_ref, layout.total_mass), tol=tol)
+    if not worst[0] < tol * 100:
+        return None
+    A = linearise(model, x)
+    control = _roll_control(model, x)
+    nv = A.shape[0] // 2
+    b = model.b
+    M = np.zeros((b.model.nv, b.model.nv))
+    mujoco.mj_fullM(b.model, b.data, M)
+    inertia = float(M[3, 3])  # glider 0's free joint, rotation about body x
+    values, vectors = np.linalg.eig(A)
+    velocity = np.abs(vectors[nv:])
+    share = velocity[3] / np.maximum(np.linalg.norm(velocity, axis=0), 1e-300)  # the free joint's roll rate
+    real = np.flatnonzero((np.abs(values.imag) <= 1e-9 * np.maximum(np.abs(values.real), 1.0)) & (values.real < 0))
+    if real.size == 0:
+        return None
+    k = real[np.argmax(share[real])]
+    lam = float(values[k].real)
+    return RollMode(float(elevon), float(math.hypot(x[0, 0], x[0, 1])), lam, -1.0 / lam, float(share[k]), inertia,
+                    -inertia * lam, control * (-1.0 / lam))
