@@ -1,4 +1,8 @@
-"""`coaegis analyse ppf --design ...`: flutter, divergence and control-reversal speeds of a design."""
+"""`coaegis analyse ppf|glider --design ...`: a design's flight physics from the model the env flies.
+
+ppf: flutter, divergence and control-reversal speeds. glider: mass, wing loading, the trimmed
+glide polar (stall speed, best glide, minimum sink), the wing's shape in a 1 g glide, the roll
+mode and the wing's first frequencies (common.cases.glider.performance, wing_modes)."""
 
 from __future__ import annotations
 
@@ -10,11 +14,15 @@ import sys
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="coaegis analyse", description=__doc__)
-    p.add_argument("case", choices=["ppf"], help="the case to analyse (pitch-plunge-flap)")
-    p.add_argument("--design", required=True, help="e.g. x_cg_w=-0.54,k_alpha=254.16,k_beta=30")
+    p.add_argument("case", choices=["ppf", "glider"], help="the case to analyse")
+    p.add_argument("--design", required=True,
+                   help="ppf: e.g. x_cg_w=-0.54,k_alpha=254.16,k_beta=30; "
+                        "glider: e.g. s_ref=0.24,aspect_ratio=17.25 or feather")
     p.add_argument("--u-max", type=float, default=150.0, help="search limit for the critical speeds, m/s")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = p.parse_args(argv)
+    if args.case == "glider":
+        return analyse_glider(args.design, args.json)
     from common.cases import ppf
 
     try:
@@ -39,6 +47,74 @@ def main(argv: list[str] | None = None) -> None:
     for key, label in (("divergence", "divergence"), ("reversal", "control reversal")):
         value = result[key]
         print(f"  {label:<16} " + (f"{value:8.2f} m/s" if value is not None else "none"))
+
+
+# What section 1 of the glider study lists that is not computed yet (reported as such).
+GLIDER_NOT_YET = ("time to 45 deg of bank", "deflection and dihedral in a 45 deg banked turn",
+                  "turn radius at 45 deg of bank")
+
+
+def analyse_glider(text: str, as_json: bool) -> None:
+    from common.cases import get_case
+    from common.cases.glider.performance import glide_polar, roll_mode
+    from common.cases.glider.wing_modes import wing_modes
+
+    case = get_case("glider")
+    try:
+        s_ref, aspect_ratio = (float(v) for v in case.parse_design(text))
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+    polar = glide_polar(s_ref, aspect_ratio, case.params)
+    best = next((t for t in polar.trims if t.failure is None and t.glide_ratio == polar.best_glide_ratio), None)
+    roll = roll_mode(s_ref, aspect_ratio, case.params, elevon=best.elevon) if best is not None else None
+    modes = wing_modes(s_ref, aspect_ratio, case.params)
+    result = {
+        "design": {"s_ref": s_ref, "aspect_ratio": aspect_ratio},
+        "mass_kg": polar.mass, "wing_loading_n_m2": polar.wing_loading,
+        "stall_speed_m_s": polar.stall_speed, "stall_note": polar.stall_note,
+        "best_glide_speed_m_s": polar.best_glide_speed, "best_glide_ratio": polar.best_glide_ratio,
+        "min_sink_rate_m_s": polar.min_sink_rate, "min_sink_speed_m_s": polar.min_sink_speed,
+        "glide_1g": None if best is None else {
+            "elevon_deg": math.degrees(best.elevon), "tip_deflection_m": best.tip_deflection,
+            "tip_twist_deg": math.degrees(best.tip_twist),
+            "effective_dihedral_deg": math.degrees(best.effective_dihedral)},
+        "roll_mode": None if roll is None else {
+            "time_constant_s": roll.time_constant, "roll_damping_n_m_s": roll.roll_damping,
+            "roll_inertia_kg_m2": roll.roll_inertia, "roll_rate_per_rad_differential": roll.roll_rate_per_elevon},
+        "wing_modes_hz": {"model_bending": modes.model_bending_hz, "model_torsion": modes.model_torsion_hz,
+                          "physical_bending": modes.physical_bending_hz, "physical_torsion": modes.physical_torsion_hz},
+        "trims": [t.__dict__ for t in polar.trims],
+        "not_computed_yet": list(GLIDER_NOT_YET),
+    }
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+
+    def num(value, fmt, unit=""):
+        return "none" if value is None else f"{value:{fmt}}{unit}"
+
+    print(f"glider s_ref={s_ref:g} m^2, aspect_ratio={aspect_ratio:g}: trimmed glides of the env's model, "
+          "still air")
+    print(f"  mass                 {polar.mass:.3f} kg, wing loading {polar.wing_loading:.1f} N/m^2")
+    print(f"  stall speed          {num(polar.stall_speed, '.2f', ' m/s')} ({polar.stall_note})")
+    print(f"  best glide           {num(polar.best_glide_ratio, '.1f')} "
+          f"at {num(polar.best_glide_speed, '.2f', ' m/s')}")
+    print(f"  minimum sink         {num(polar.min_sink_rate, '.3f', ' m/s')} "
+          f"at {num(polar.min_sink_speed, '.2f', ' m/s')}")
+    if best is not None:
+        print(f"  1 g glide (best)     tip {best.tip_deflection * 1e3:.2f} mm up, "
+              f"twist {math.degrees(best.tip_twist):.3f} deg, "
+              f"effective dihedral {math.degrees(best.effective_dihedral):.2f} deg")
+    if roll is not None:
+        print(f"  roll mode            {roll.time_constant * 1e3:.1f} ms, L_p {roll.roll_damping:.3f} N m s, "
+              f"{roll.roll_rate_per_elevon:.2f} rad/s per rad of differential")
+    print(f"  wing modes           model: bending {modes.model_bending_hz:.1f} Hz, "
+          f"torsion {modes.model_torsion_hz:.1f} Hz (armature-capped); "
+          f"physical: {modes.physical_bending_hz:.1f} Hz, {modes.physical_torsion_hz:.0f} Hz")
+    failed = [t for t in polar.trims if t.failure]
+    if failed:
+        print(f"  {len(failed)} of {len(polar.trims)} elevon settings did not trim, e.g. {failed[0].failure}")
+    print(f"  not computed yet:    {'; '.join(GLIDER_NOT_YET)}")
 
 
 if __name__ == "__main__":

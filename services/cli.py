@@ -18,7 +18,7 @@ SERVICES = {
     "evaluate": ("services.report.evaluate", "fly finished runs' final designs on fresh episodes (fair comparison)"),
     "study": ("services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
     "sweep": ("services.sweep.cli", "train a fixed design at every grid point: the design space's ground truth"),
-    "analyse": ("services.analysis_cli", "critical-speed analysis of a design (pitch-plunge-flap)"),
+    "analyse": ("services.analysis_cli", "a design's physics (ppf: critical speeds; glider: glide, roll, wing modes)"),
     "router": ("services.router.cli", "run a Zenoh router for a multi-machine cluster"),
     "certs": ("services.router.certs", "generate a development CA, per-role certificates and passwords"),
     "loadgen": ("services.loadgen.service", "many synthetic rollout workers (no simulator) for scale tests"),

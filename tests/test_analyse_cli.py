@@ -1,0 +1,46 @@
+"""`coaegis analyse`: the design analyses a user runs, as a user runs them (a process)."""
+
+import json
+import math
+
+from runs import coaegis
+
+from common.cases.glider.performance import glide_polar, roll_mode
+from common.cases.glider.wing_modes import wing_modes
+
+
+def test_analyse_glider_json_reports_the_library_numbers_for_a_named_design():
+    result = coaegis("analyse", "glider", "--design", "feather", "--json", timeout=120)
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["design"] == {"s_ref": 0.24, "aspect_ratio": 17.25}
+    polar = glide_polar(0.24, 17.25)
+    assert out["stall_speed_m_s"] == polar.stall_speed and out["best_glide_ratio"] == polar.best_glide_ratio
+    assert out["min_sink_rate_m_s"] == polar.min_sink_rate and out["mass_kg"] == polar.mass
+    best = next(t for t in polar.trims if t.glide_ratio == polar.best_glide_ratio)
+    assert out["glide_1g"]["tip_deflection_m"] == best.tip_deflection
+    assert out["roll_mode"]["time_constant_s"] == roll_mode(0.24, 17.25, elevon=best.elevon).time_constant
+    assert out["wing_modes_hz"]["physical_bending"] == wing_modes(0.24, 17.25).physical_bending_hz
+    assert len(out["trims"]) == len(polar.trims) and all(t["failure"] is None for t in out["trims"])
+    assert "time to 45 deg of bank" in out["not_computed_yet"]  # said, not left out silently
+
+
+def test_analyse_glider_table_and_bad_designs_named():
+    result = coaegis("analyse", "glider", "--design", "s_ref=0.133,aspect_ratio=6.05", timeout=120)
+    assert result.returncode == 0, result.stderr
+    for label in ("stall speed", "best glide", "minimum sink", "roll mode", "wing modes", "not computed yet"):
+        assert label in result.stdout
+    for design, name in (("s_ref=0.5,aspect_ratio=10", "s_ref"), ("s_ref=0.2,aspect_ratio=40", "aspect_ratio"),
+                         ("glidey", "feather")):
+        bad = coaegis("analyse", "glider", "--design", design, timeout=60)
+        assert bad.returncode == 1 and name in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_analyse_ppf_json_and_a_bad_speed_limit():
+    result = coaegis("analyse", "ppf", "--design", "x_cg_w=-0.54,k_alpha=254.16,k_beta=30", "--json", timeout=120)
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert {"flutter", "divergence", "reversal", "design"} <= set(out)
+    assert all(math.isfinite(f["speed"]) for f in out["flutter"])
+    bad = coaegis("analyse", "ppf", "--design", "x_cg_w=-0.54,k_alpha=254.16,k_beta=30", "--u-max", "-1")
+    assert bad.returncode == 1 and "--u-max" in bad.stderr
