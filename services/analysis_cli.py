@@ -10,19 +10,29 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="coaegis analyse", description=__doc__)
     p.add_argument("case", choices=["ppf", "glider"], help="the case to analyse")
-    p.add_argument("--design", required=True,
+    p.add_argument("--design", default=None,
                    help="ppf: e.g. x_cg_w=-0.54,k_alpha=254.16,k_beta=30; "
                         "glider: e.g. s_ref=0.24,aspect_ratio=17.25 or feather")
     p.add_argument("--u-max", type=float, default=150.0, help="search limit for the critical speeds, m/s")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--grid", default=None, help="glider: NxM designs over (S_ref, AR) instead of --design "
+                   "(2..20 each); writes glider_metrics.json and glider_maps.png into --out")
+    p.add_argument("--out", default="glider-maps", help="glider --grid: the output directory")
     args = p.parse_args(argv)
     if args.case == "glider":
+        if args.grid is not None:
+            return analyse_glider_grid(args.grid, Path(args.out), args.json)
+        if args.design is None:
+            sys.exit("error: --design or --grid is required")
         return analyse_glider(args.design, args.json)
+    if args.design is None:
+        sys.exit("error: --design is required")
     from common.cases import ppf
 
     try:
@@ -115,6 +125,59 @@ def analyse_glider(text: str, as_json: bool) -> None:
     if failed:
         print(f"  {len(failed)} of {len(polar.trims)} elevon settings did not trim, e.g. {failed[0].failure}")
     print(f"  not computed yet:    {'; '.join(GLIDER_NOT_YET)}")
+
+
+def parse_grid(text: str) -> tuple[int, int]:
+    """(points in S_ref, points in AR) from "NxM", each 2..20; ValueError naming --grid."""
+    parts = text.lower().split("x")
+    try:
+        n, m = (int(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"--grid: {text!r} is not points per axis such as 5x5 (S_ref x AR)") from None
+    if not (2 <= n <= 20 and 2 <= m <= 20):
+        raise ValueError(f"--grid: {text!r}: each axis needs 2..20 points")
+    return n, m
+
+
+def analyse_glider_grid(text: str, out: Path, as_json: bool) -> None:
+    import time
+
+    import numpy as np
+
+    from common.cases import get_case
+    from common.cases.glider.performance import METRICS, design_metrics
+    from common.atomic_io import atomic_write_text
+
+    try:
+        n, m = parse_grid(text)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+    case = get_case("glider")
+    space = case.design_space
+    s_values, ar_values = np.linspace(space.lower[0], space.upper[0], n), np.linspace(space.lower[1], space.upper[1], m)
+    designs = np.array([(s, a) for a in ar_values for s in s_values])
+    started = time.monotonic()
+    rows = design_metrics(designs, case.params)
+    elapsed = time.monotonic() - started
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "glider_metrics.json", json.dumps({"grid": [n, m], "units": METRICS, "designs": rows,
+                                                               "seconds": elapsed}, indent=2) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from services.report.glider_maps import metric_maps
+
+    fig = metric_maps(rows)
+    fig.savefig(out / "glider_maps.png", dpi=110)
+    if as_json:
+        print(json.dumps({"grid": [n, m], "designs": rows}, indent=2))
+        return
+    print(f"{n} x {m} glider designs in {elapsed:.0f} s: {out / 'glider_metrics.json'}, {out / 'glider_maps.png'}")
+    for name in ("min_sink_rate", "best_glide_ratio", "roll_damping"):
+        values = [(r[name], r["s_ref"], r["aspect_ratio"]) for r in rows if r[name] is not None]
+        lo, hi = min(values), max(values)
+        print(f"  {name:<22} {lo[0]:.4g} at ({lo[1]:.3g}, {lo[2]:.3g}) .. {hi[0]:.4g} at ({hi[1]:.3g}, {hi[2]:.3g}) "
+              f"{METRICS[name]}")
 
 
 if __name__ == "__main__":

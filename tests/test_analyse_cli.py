@@ -44,3 +44,23 @@ def test_analyse_ppf_json_and_a_bad_speed_limit():
     assert all(math.isfinite(f["speed"]) for f in out["flutter"])
     bad = coaegis("analyse", "ppf", "--design", "x_cg_w=-0.54,k_alpha=254.16,k_beta=30", "--u-max", "-1")
     assert bad.returncode == 1 and "--u-max" in bad.stderr
+
+
+def test_analyse_glider_grid_writes_the_metrics_and_maps_of_every_design(tmp_path):
+    from common.cases.glider.performance import METRICS, design_metrics
+
+    out = tmp_path / "maps"
+    result = coaegis("analyse", "glider", "--grid", "2x2", "--out", str(out), timeout=180)
+    assert result.returncode == 0, result.stderr
+    saved = json.loads((out / "glider_metrics.json").read_text())
+    assert saved["grid"] == [2, 2] and saved["units"] == METRICS and len(saved["designs"]) == 4
+    corners = {(d["s_ref"], d["aspect_ratio"]) for d in saved["designs"]}
+    assert corners == {(0.04, 4.0), (0.3, 4.0), (0.04, 24.0), (0.3, 24.0)}
+    again = design_metrics([[0.3, 24.0]])[0]
+    [row] = [d for d in saved["designs"] if (d["s_ref"], d["aspect_ratio"]) == (0.3, 24.0)]
+    for name in METRICS:
+        assert row[name] == again[name], name  # the batched grid gives the one-design numbers
+    assert (out / "glider_maps.png").stat().st_size > 10_000
+    for grid in ("3", "1x5", "3x30", "axb"):
+        bad = coaegis("analyse", "glider", "--grid", grid, "--out", str(tmp_path / "bad"), timeout=60)
+        assert bad.returncode == 1 and "--grid" in bad.stderr and not (tmp_path / "bad").exists()

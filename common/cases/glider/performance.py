@@ -33,7 +33,6 @@ import numpy as np
 
 from common.cases.glider import kernel
 from common.cases.glider.batch import ThermalGliderBatch
-from common.cases.glider.layout import glider_layout
 from common.cases.glider.params import GliderParams
 from common.cases.glider.space import check_designs
 
@@ -84,16 +83,20 @@ class _TrimModel:
     the J wing joint angles rad; residuals (n, 3 + J): the accelerations of v_x, v_z and the pitch
     rate and of every joint (m/s^2, rad/s^2)."""
 
-    def __init__(self, s_ref: float, aspect_ratio: float, elevons: np.ndarray, params: GliderParams,
+    def __init__(self, designs: np.ndarray, elevons: np.ndarray, params: GliderParams,
                  target_alpha_e: float | None = None):
+        """designs (n, 2) [S_ref m^2, AR] and elevons (n,) rad: glider i's design and setting."""
         n = elevons.size
+        designs = np.asarray(designs, float).reshape(n, 2)
         # With a target, the elevon setting is one more unknown (the last of x, rad) and the
         # sections' mean effective angle minus the target one more residual (rad).
         self.target = target_alpha_e
         self.n, self.params = n, params
         self.b = b = ThermalGliderBatch(n, seeds=list(range(n)), params=params)
-        b.set_designs(np.arange(n), np.tile([s_ref, aspect_ratio], (n, 1)))
+        b.set_designs(np.arange(n), designs)
         b.reset(np.arange(n))
+        self.s_ref = designs[:, 0]
+        self.mass = np.array([L.total_mass for L in b.layouts])
         self.command = np.repeat(elevons[:, None], 2, axis=1)
         self.n_joints = b._nq - 7
         self.wind = np.zeros((n, 2 * params.n_sections))
@@ -146,12 +149,12 @@ class _TrimModel:
         self.residual(x)
         return rel[:, 2] - rest[:, 2], pitch - pitch_rest, np.arctan2(rel[:, 2], rel[:, 1])
 
-    def initial(self, s_ref: float, mass: float) -> np.ndarray:
+    def initial(self) -> np.ndarray:
         """A start near the trim: the speed that holds the weight at the lift the setting trims a
         rigid wing at, a shallow glide, the pitch of that lift coefficient's angle."""
         p, af = self.params, self.params.aerofoil
         cl = np.clip((af.cm0 + af.cm_delta * self.command[:, 0]) / p.static_margin, 0.05, af.cl_stall)
-        v = np.sqrt(2 * mass * p.gravity / (p.rho_air * s_ref * cl))
+        v = np.sqrt(2 * self.mass * p.gravity / (p.rho_air * self.s_ref * cl))
         gamma = 0.05
         alpha = (cl - af.cl0) / af.cl_alpha - self.command[:, 0] * af.cl_delta / af.cl_alpha
         x = np.zeros((self.n, 3 + self.n_joints + (self.target is not None)))
@@ -198,63 +201,88 @@ def glide_polar(s_ref: float, aspect_ratio: float, params: GliderParams | None =
     that of the trim at the stall angle). Raises ValueError naming the parameter for a design
     outside the design space or settings beyond the elevons' travel."""
     p = params if params is not None else GliderParams()
-    check_designs([[s_ref, aspect_ratio]])
-    layout = glider_layout(s_ref, aspect_ratio, p)
-    stall_speed, stall_note, stall_elevon = _stall_trim(s_ref, aspect_ratio, layout.total_mass, p, tol)
-    if elevons is None:  # from lift coefficient ~0.05 to the stall trim (or, without one, the travel)
-        lo = float(np.clip(trim_guess(0.05, p), -p.elevon_max, p.elevon_max))
-        hi = stall_elevon if stall_elevon is not None else -p.elevon_max
-        elevons = np.linspace(lo, hi, n_settings)
-    elevons = np.asarray(elevons, float)
-    if elevons.ndim != 1 or elevons.size < 1 or np.any(np.abs(elevons) > p.elevon_max + 1e-12):
-        raise ValueError(f"elevons: settings within +-elevon_max = {p.elevon_max:.4f} rad, got {elevons!r}")
-    model = _TrimModel(s_ref, aspect_ratio, elevons, p)
-    x, worst = solve_trims(model, model.initial(s_ref, layout.total_mass), tol=tol)
-    deflection, twist, dihedral = model.wing_shape(x)
-    alpha_e = model.alpha_e.mean(axis=1)  # (wing_shape leaves the model at the solution)
-    trims = []
-    for i in range(elevons.size):
-        vx, vz = x[i, 0], x[i, 1]
-        if not worst[i] < tol * 100:
-            trims.append(GlideTrim(float(elevons[i]), *[None] * 7,
-                                   f"no trim: the model's accelerations stay at {worst[i]:.2g} after Newton's method"))
-        elif not (vx > 0 and vz < 0):
-            trims.append(GlideTrim(float(elevons[i]), *[None] * 7,
-                                   "no glide: the equilibrium found does not descend forwards"))
-        else:
-            trims.append(GlideTrim(float(elevons[i]), float(math.hypot(vx, vz)), float(-vz), float(vx / -vz),
-                                   float(alpha_e[i]), float(deflection[i]), float(twist[i]), float(dihedral[i]),
-                                   None))
-    stall = p.aerofoil.alpha_stall
+    if elevons is not None:
+        elevons = np.asarray(elevons, float)
+        if elevons.ndim != 1 or elevons.size < 1 or np.any(np.abs(elevons) > p.elevon_max + 1e-12):
+            raise ValueError(f"elevons: settings within +-elevon_max = {p.elevon_max:.4f} rad, got {elevons!r}")
+    return glide_polars(np.array([[s_ref, aspect_ratio]], float), p, elevons, tol, n_settings)[0]
+
+
+def glide_polars(designs: np.ndarray, params: GliderParams | None = None, elevons: np.ndarray | None = None,
+                 tol: float = 1e-8, n_settings: int = 60, max_gliders: int = 512) -> list[GlidePolar]:
+    """glide_polar of every design (k, 2), batched: the stall trims of all designs in one
+    model, then the settings of as many designs per model as max_gliders allows (a model's
+    compile grows faster than its size)."""
+    p = params if params is not None else GliderParams()
+    designs = check_designs(designs)
+    k = len(designs)
+    stall = _stall_trims(designs, p, tol)
+    lo = float(np.clip(trim_guess(0.05, p), -p.elevon_max, p.elevon_max))
+    grids = [np.asarray(elevons, float) if elevons is not None else
+             np.linspace(lo, st[2] if st[2] is not None else -p.elevon_max, n_settings) for st in stall]
+    per_model = max(1, max_gliders // max(len(g) for g in grids))
+    polars = []
+    for start in range(0, k, per_model):
+        chunk = range(start, min(start + per_model, k))
+        rows = np.concatenate([np.repeat(designs[i][None], len(grids[i]), axis=0) for i in chunk])
+        settings = np.concatenate([grids[i] for i in chunk])
+        model = _TrimModel(rows, settings, p)
+        x, worst = solve_trims(model, model.initial(), tol=tol)
+        deflection, twist, dihedral = model.wing_shape(x)
+        alpha_e = model.alpha_e.mean(axis=1)  # (wing_shape leaves the model at the solution)
+        offset = 0
+        for i in chunk:
+            rows_i = range(offset, offset + len(grids[i]))
+            offset += len(grids[i])
+            trims = [_trim(float(settings[j]), x[j], worst[j], alpha_e[j], deflection[j], twist[j], dihedral[j], tol)
+                     for j in rows_i]
+            polars.append(_polar(designs[i], trims, stall[i], model.mass[rows_i.start], p))
+    return polars
+
+
+def _trim(elevon, x, worst, alpha_e, deflection, twist, dihedral, tol) -> GlideTrim:
+    vx, vz = x[0], x[1]
+    if not worst < tol * 100:
+        return GlideTrim(elevon, *[None] * 7, f"no trim: the model's accelerations stay at {worst:.2g} after "
+                         "Newton's method")
+    if not (vx > 0 and vz < 0):
+        return GlideTrim(elevon, *[None] * 7, "no glide: the equilibrium found does not descend forwards")
+    return GlideTrim(elevon, float(math.hypot(vx, vz)), float(-vz), float(vx / -vz), float(alpha_e),
+                     float(deflection), float(twist), float(dihedral), None)
+
+
+def _polar(design, trims: list[GlideTrim], stall, mass: float, p: GliderParams) -> GlidePolar:
     ok = [t for t in trims if t.failure is None]
-    below = [t for t in ok if t.alpha_e <= stall]
+    below = [t for t in ok if t.alpha_e <= p.aerofoil.alpha_stall]
     best = max(below, key=lambda t: t.glide_ratio) if below else None
     least = min(below, key=lambda t: t.sink_rate) if below else None
-    note = stall_note
+    s_ref, aspect_ratio = float(design[0]), float(design[1])
     return GlidePolar(
-        s_ref=float(s_ref), aspect_ratio=float(aspect_ratio), mass=layout.total_mass,
-        wing_loading=layout.total_mass * p.gravity / s_ref, trims=tuple(trims), stall_speed=stall_speed,
-        stall_note=note, best_glide_speed=best.airspeed if best else None,
-        best_glide_ratio=best.glide_ratio if best else None, min_sink_rate=least.sink_rate if least else None,
-        min_sink_speed=least.airspeed if least else None)
+        s_ref=s_ref, aspect_ratio=aspect_ratio, mass=float(mass), wing_loading=float(mass) * p.gravity / s_ref,
+        trims=tuple(trims), stall_speed=stall[0], stall_note=stall[1],
+        best_glide_speed=best.airspeed if best else None, best_glide_ratio=best.glide_ratio if best else None,
+        min_sink_rate=least.sink_rate if least else None, min_sink_speed=least.airspeed if least else None)
 
 
-def _stall_trim(s_ref: float, aspect_ratio: float, mass: float, p: GliderParams,
-                tol: float) -> tuple[float | None, str, float | None]:
-    """(airspeed m/s, note, elevon setting rad) of the trim whose sections' mean effective angle
-    is the stall angle, the elevon setting solved for with the rest of the state; (None, why,
-    None) without one."""
+def _stall_trims(designs: np.ndarray, p: GliderParams, tol: float) -> list[tuple[float | None, str, float | None]]:
+    """Per design (airspeed m/s, note, elevon setting rad) of the trim whose sections' mean
+    effective angle is the stall angle, the elevon setting solved for with the rest of the
+    state; (None, why, None) without one. All designs in one model."""
     guess = float(np.clip(trim_guess(p.aerofoil.cl_stall, p), -p.elevon_max, p.elevon_max))
-    model = _TrimModel(s_ref, aspect_ratio, np.array([guess]), p, target_alpha_e=p.aerofoil.alpha_stall)
-    x, worst = solve_trims(model, model.initial(s_ref, mass), tol=tol)
-    elevon = float(x[0, -1])
-    if not worst[0] < tol * 100:
-        return None, f"no trim at the stall angle: the model's accelerations stay at {worst[0]:.2g}", None
-    if abs(elevon) > p.elevon_max:
-        return None, (f"the elevons cannot hold the stall angle: it needs {math.degrees(elevon):.1f} deg, "
-                      f"beyond their {math.degrees(p.elevon_max):.0f} deg"), None
-    return (float(math.hypot(x[0, 0], x[0, 1])), f"the trim at the stall angle, elevons {math.degrees(elevon):.2f} deg",
-            elevon)
+    model = _TrimModel(designs, np.full(len(designs), guess), p, target_alpha_e=p.aerofoil.alpha_stall)
+    x, worst = solve_trims(model, model.initial(), tol=tol)
+    out = []
+    for i in range(len(designs)):
+        elevon = float(x[i, -1])
+        if not worst[i] < tol * 100:
+            out.append((None, f"no trim at the stall angle: the model's accelerations stay at {worst[i]:.2g}", None))
+        elif abs(elevon) > p.elevon_max:
+            out.append((None, f"the elevons cannot hold the stall angle: it needs {math.degrees(elevon):.1f} deg, "
+                              f"beyond their {math.degrees(p.elevon_max):.0f} deg", None))
+        else:
+            out.append((float(math.hypot(x[i, 0], x[i, 1])),
+                        f"the trim at the stall angle, elevons {math.degrees(elevon):.2f} deg", elevon))
+    return out
 
 
 @dataclass(frozen=True)
@@ -341,9 +369,8 @@ def roll_mode(s_ref: float, aspect_ratio: float, params: GliderParams | None = N
         if not best:
             return None
         elevon = best[0].elevon
-    layout = glider_layout(s_ref, aspect_ratio, p)
-    model = _TrimModel(s_ref, aspect_ratio, np.array([float(elevon)]), p)
-    x, worst = solve_trims(model, model.initial(s_ref, layout.total_mass), tol=tol)
+    model = _TrimModel(np.array([[s_ref, aspect_ratio]], float), np.array([float(elevon)]), p)
+    x, worst = solve_trims(model, model.initial(), tol=tol)
     if not worst[0] < tol * 100:
         return None
     A = linearise(model, x)
@@ -363,3 +390,40 @@ def roll_mode(s_ref: float, aspect_ratio: float, params: GliderParams | None = N
     lam = float(values[k].real)
     return RollMode(float(elevon), float(math.hypot(x[0, 0], x[0, 1])), lam, -1.0 / lam, float(share[k]), inertia,
                     -inertia * lam, control * (-1.0 / lam))
+
+
+# The metrics of `design_metrics`, with their units, in the order maps and tables show them.
+METRICS = {
+    "wing_loading": "N/m^2", "stall_speed": "m/s", "best_glide_speed": "m/s", "best_glide_ratio": "-",
+    "min_sink_rate": "m/s", "tip_deflection_1g": "mm", "effective_dihedral_1g": "deg", "roll_time_constant": "ms",
+    "roll_damping": "N m s", "roll_rate_per_differential": "1/s", "model_bending_hz": "Hz",
+    "physical_bending_hz": "Hz", "physical_torsion_hz": "Hz",
+}
+
+
+def design_metrics(designs: np.ndarray, params: GliderParams | None = None, n_settings: int = 30) -> list[dict]:
+    """Every metric of METRICS (None where the design has no such trim or mode) for each design
+    (k, 2): the glide polars batched (glide_polars), then each design's roll mode at its
+    best-glide trim and its wing modes."""
+    from common.cases.glider.wing_modes import wing_modes
+
+    p = params if params is not None else GliderParams()
+    out = []
+    for polar in glide_polars(designs, p, n_settings=n_settings):
+        best = next((t for t in polar.trims if t.failure is None and t.glide_ratio == polar.best_glide_ratio), None)
+        roll = roll_mode(polar.s_ref, polar.aspect_ratio, p, elevon=best.elevon) if best is not None else None
+        modes = wing_modes(polar.s_ref, polar.aspect_ratio, p)
+        out.append({
+            "s_ref": polar.s_ref, "aspect_ratio": polar.aspect_ratio, "mass": polar.mass,
+            "wing_loading": polar.wing_loading, "stall_speed": polar.stall_speed,
+            "best_glide_speed": polar.best_glide_speed, "best_glide_ratio": polar.best_glide_ratio,
+            "min_sink_rate": polar.min_sink_rate,
+            "tip_deflection_1g": None if best is None else best.tip_deflection * 1e3,
+            "effective_dihedral_1g": None if best is None else math.degrees(best.effective_dihedral),
+            "roll_time_constant": None if roll is None else roll.time_constant * 1e3,
+            "roll_damping": None if roll is None else roll.roll_damping,
+            "roll_rate_per_differential": None if roll is None else roll.roll_rate_per_elevon,
+            "model_bending_hz": modes.model_bending_hz, "physical_bending_hz": modes.physical_bending_hz,
+            "physical_torsion_hz": modes.physical_torsion_hz,
+        })
+    return out
