@@ -229,3 +229,26 @@ def test_glider_flight_path_needs_a_final_design_and_a_policy(tmp_path, capsys):
     assert code == 0 and "no checkpoints/learner.pt, no flight path" in err
     code, _, err = report_here(capsys, str(tmp_path / "nothing-here"))
     assert code == 2 and "not a directory" in err
+
+
+def test_glider_runs_are_drawn_over_the_maps_of_analyse_glider_grid(tmp_path, capsys):
+    from common.cases.glider.performance import METRICS
+
+    run_dir = tmp_path / "glider"
+    run_dir.mkdir()
+    (run_dir / "metrics.csv").write_text("step,mean_return_100\n100,1.0\n200,2.0\n")
+    (run_dir / "summary.json").write_text(json.dumps({"run": "g", "case": "glider", "mode": "fixed", "seed": 0,
+                                                      "best_design": {"s_ref": 0.24, "aspect_ratio": 17.25}}))
+    rows = [{"s_ref": s, "aspect_ratio": a, **{name: s * a + k for k, name in enumerate(METRICS)}}
+            for s in (0.04, 0.3) for a in (4.0, 24.0)]
+    maps = tmp_path / "glider_metrics.json"
+    maps.write_text(json.dumps({"grid": [2, 2], "units": METRICS, "designs": rows}))
+    out = tmp_path / "out"
+    code, _, err = report_here(capsys, str(run_dir), "--out", str(out), "--glider-maps", str(maps))
+    assert code == 0, err
+    assert (out / "glider_maps_g.png").stat().st_size > 10_000
+    assert "![glider_maps_g.png](glider_maps_g.png)" in (out / "report.md").read_text()
+    for bad, why in (("{}", "no designs"), ("not json", "not a readable")):
+        maps.write_text(bad)
+        code, _, err = report_here(capsys, str(run_dir), "--out", str(out), "--glider-maps", str(maps))
+        assert code == 2 and "--glider-maps" in err and why in err

@@ -50,6 +50,19 @@ def load_sweep(sweep_dir: Path) -> dict:
     return sweep
 
 
+def load_glider_maps(path: Path) -> dict:
+    """A glider_metrics.json of `coaegis analyse glider --grid`, checked enough to draw."""
+    import json
+
+    try:
+        maps = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RunDirError(f"--glider-maps {path}: not a readable glider_metrics.json ({exc})") from None
+    if not isinstance(maps, dict) or not isinstance(maps.get("designs"), list) or not maps["designs"]:
+        raise RunDirError(f"--glider-maps {path}: no designs (write it with coaegis analyse glider --grid NxM)")
+    return maps
+
+
 class Report:
     def __init__(self, runs: list[RunData], out: Path):
         self.runs, self.out = runs, out
@@ -128,6 +141,36 @@ class Report:
                 self.ppf(run)
             elif run.case == "glider":
                 self.glider(run)
+
+    def glider_maps(self, maps: dict, path: Path) -> None:
+        """Each glider run's component means over the outer iterations, and its best design, over
+        the maps of the model's flight physics (a --grid glider_metrics.json)."""
+        from services.report import glider_maps
+
+        for run in self.runs:
+            if run.case != "glider":
+                continue
+            overlays = []
+            if run.states:
+                names = run.states[-1]["space"]["names"]
+                s, a = names.index("s_ref"), names.index("aspect_ratio")
+                tracks: dict[int, list[tuple[float, float]]] = {}
+                for state in run.states:
+                    for c in state["components"]:
+                        if c.get("live", True):
+                            tracks.setdefault(int(c["id"]), []).append((float(c["mean"][s]), float(c["mean"][a])))
+                overlays += [(f"component {cid}", points) for cid, points in sorted(tracks.items())]
+            best = (run.summary or {}).get("best_design")
+            if best:
+                overlays.append(("best design", [(float(best["s_ref"]), float(best["aspect_ratio"]))]))
+            if not overlays:
+                self.notes.append(f"{run.run_id}: no distribution and no final design to draw over the glider maps")
+                continue
+            fig = glider_maps.metric_maps(maps["designs"], glider_maps.REPORT_METRICS, columns=3,
+                                          overlays=tuple(overlays))
+            self.add("Glider", fig, f"glider_maps_{safe_name(run.run_id)}.png",
+                     f"{run.run_id}: its components' means (lines, a dot at the last) and its best design over the "
+                     f"model's flight physics from `coaegis analyse glider --grid` ({path.name}).")
 
     def glider(self, run: RunData) -> None:
         design = (run.summary or {}).get("best_design")
@@ -209,11 +252,14 @@ def main(argv: list[str] | None = None) -> None:
                                    "the end)")
     p.add_argument("--sweep", metavar="SWEEP_DIR", help="also draw each run's component means over this `coaegis "
                                                          "sweep` heat map")
+    p.add_argument("--glider-maps", metavar="FILE", help="a glider_metrics.json of `coaegis analyse glider --grid`: "
+                                                          "draw each glider run's designs over its maps")
     args = p.parse_args(argv)
     steps = parse_steps(args.steps)
     try:
         runs = [load_run(d) for d in args.run_dirs]
         sweep = load_sweep(Path(args.sweep)) if args.sweep else None
+        maps = load_glider_maps(Path(args.glider_maps)) if args.glider_maps else None
     except RunDirError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -226,6 +272,8 @@ def main(argv: list[str] | None = None) -> None:
     report.case_figures()
     if sweep is not None:
         report.sweep(sweep, Path(args.sweep))
+    if maps is not None:
+        report.glider_maps(maps, Path(args.glider_maps))
     (out / "report.md").write_text(report.markdown())
     for _, name, _ in report.figures:
         print(out / name)
