@@ -23,7 +23,7 @@ run: install
 	$(VENV)/bin/coaegis run smd $(ARGS)
 
 test: install
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -rs $(ARGS)
 
 bench: install
 	$(PY) benchmarks/smd_study.py

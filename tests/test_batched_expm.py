@@ -56,7 +56,7 @@ def test_random_matrices_match_a_high_precision_reference(n, norm, skew):
     than 1e-12 of the norm (~1e-12 for 2 x 2 at norm 10 and 13 x 13 at norm 1000, ~6e-11 for
     5 x 5 at norm 1000, ~2e-11 for the skew 8 x 8), so they are checked against the exact
     exponential instead of scipy."""
-    mpmath = pytest.importorskip("mpmath")
+    import mpmath  # a dev dependency
     rng = np.random.default_rng(int(norm) + 100 * n)
     X = (skew_stack if skew else random_stack)(rng, 6, n, norm)
     with mpmath.workdps(60):

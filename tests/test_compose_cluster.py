@@ -32,11 +32,10 @@ from pathlib import Path
 
 import pytest
 
-yaml = pytest.importorskip("yaml")
-pytest.importorskip("zenoh")
-pytest.importorskip("cryptography")
+import yaml  # (a dev dependency: a broken install fails here, it does not skip)
 
 import _netns  # noqa: E402
+from _required import require  # noqa: E402
 from _cluster import REPO, SHORT, Procs, wait_for  # noqa: E402
 
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -177,12 +176,12 @@ def test_compose_file_is_valid():
                 {k: str(v) for k, v in (service.get("environment") or {}).items()}, name
         checked.append("docker-compose config")
     if COMPOSE_SPEC.exists():
-        jsonschema = pytest.importorskip("jsonschema")
+        import jsonschema
         # The file names draft 2019-09 by an old URI that jsonschema does not recognise: say it here.
         jsonschema.Draft201909Validator(json.loads(COMPOSE_SPEC.read_text())).validate(load_compose({}))
         checked.append("compose-spec JSON schema")
-    if not checked:
-        pytest.skip("neither docker-compose nor the compose spec schema is installed (apt-get install docker-compose)")
+    require("compose validation", None if checked else "neither docker-compose nor the compose spec schema is "
+            "installed (apt-get install docker-compose)", "COAEGIS_SKIP_COMPOSE")
     print(f"compose file validated by: {', '.join(checked)}", file=sys.stderr)
 
 
@@ -220,9 +219,7 @@ def test_compose_file_declares_the_deployment():
 
 @pytest.fixture
 def topology():
-    why = _netns.available()
-    if why:
-        pytest.skip(why)
+    require("network-namespace cluster tests", _netns.available(), "COAEGIS_SKIP_NETNS")
     topo = _netns.Topology()
     try:
         yield topo

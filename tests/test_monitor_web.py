@@ -9,7 +9,7 @@ One scenario (a module fixture) drives everything, and the tests below check wha
 * the run's summary.json must equal that of the same run without any monitor.
 
 Needs Debian's `chromium` and `chromium-driver`; without them the browser tests fail with a clear
-message, unless COAEGIS_SKIP_BROWSER=1 (then they skip and the rest still runs).
+message, unless COAEGIS_SKIP_BROWSER is set to a reason (then they skip and the rest still runs).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import pytest
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-SKIP_BROWSER = os.environ.get("COAEGIS_SKIP_BROWSER") == "1"
+SKIP_BROWSER = os.environ.get("COAEGIS_SKIP_BROWSER", "").strip()  # any value: the reason to skip
 # 8 slots x 256 steps a round, an outer iteration per round, warm start of one round, a prune every
 # second outer iteration: 4 components at the start, 2 after step 4096, 1 after step 8192, end at 12288.
 SHORT = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "n_env=8", "--set", "n_design=4",
@@ -151,7 +151,7 @@ def start_browser():
     missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not Path(p).exists()]
     if missing:
         raise RuntimeError(f"{' and '.join(missing)} not found: install Debian's packages with "
-                           "`apt-get install -y chromium chromium-driver` (or set COAEGIS_SKIP_BROWSER=1 to skip "
+                           "`apt-get install -y chromium chromium-driver` (or set COAEGIS_SKIP_BROWSER=<why> to skip "
                            "the browser tests)")
     try:
         from selenium import webdriver
@@ -304,7 +304,7 @@ def live_tokens(hub: str, run: str) -> list[str]:
 
 def need_browser(sc: Scenario) -> None:
     if SKIP_BROWSER:
-        pytest.skip("COAEGIS_SKIP_BROWSER=1")
+        pytest.skip(f"COAEGIS_SKIP_BROWSER={SKIP_BROWSER}")
     if sc.browser_error:
         pytest.fail(f"no headless browser: {sc.browser_error}")
 

@@ -188,7 +188,6 @@ def write_ppf_run(run_dir: Path) -> None:
 
 
 def test_ppf_report_draws_critical_speeds_root_locus_and_the_pairwise_grid(tmp_path, capsys):
-    pytest.importorskip("common.cases.ppf.analysis", reason="the ppf case is not in this version")
     write_ppf_run(tmp_path / "ppf")
     out = tmp_path / "out"
     code, _, err = report_here(capsys, str(tmp_path / "ppf"), "--out", str(out))

@@ -21,8 +21,7 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
-pytest.importorskip("cryptography")
+import zenoh  # (a broken install fails here, it does not skip)
 
 from _cluster import (  # noqa: E402
     ROUTER_CONFIG, SHORT, Procs, free_port, no_retry, port_open, python, read_json5, wait_for, write_config,
