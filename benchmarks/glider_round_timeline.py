@@ -146,7 +146,10 @@ def print_round(run_dir: Path, env_total: float | None, end_to_end: float | None
     print("|---|" + "--:|" * (len(LEARNER_PHASES) + 1))
     print("| learner | " + " | ".join(f"{learner[k]:.2f}" for k in LEARNER_PHASES) + f" | {round_s:.2f} |")
     per_round = steps_per_round / round_s
-    share = (lambda rate: f"{rate / env_total:.2f}") if env_total else (lambda rate: "-")
+
+    def share(rate: float) -> str:
+        return f"{rate / env_total:.2f}" if env_total else "-"
+
     print("\n| measure | steps/s | of the two-process env benchmark |")
     print("|---|--:|--:|")
     print(f"| the rounds (steps per round / mean round) | {per_round:,.0f} | {share(per_round)} |")

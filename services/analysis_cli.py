@@ -7,6 +7,7 @@ mode and the wing's first frequencies (common.cases.glider.performance, wing_mod
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -93,7 +94,7 @@ def analyse_glider(text: str, as_json: bool) -> None:
             "roll_inertia_kg_m2": roll.roll_inertia, "roll_rate_per_rad_differential": roll.roll_rate_per_elevon},
         "wing_modes_hz": {"model_bending": modes.model_bending_hz, "model_torsion": modes.model_torsion_hz,
                           "physical_bending": modes.physical_bending_hz, "physical_torsion": modes.physical_torsion_hz},
-        "trims": [t.__dict__ for t in polar.trims],
+        "trims": [dataclasses.asdict(t) for t in polar.trims],
         "not_computed_yet": list(GLIDER_NOT_YET),
     }
     if as_json:

@@ -17,8 +17,8 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from common.cases.glider.layout import GliderLayout
-from common.cases.glider.mjcf import FUSELAGE_RADIUS
+from common.cases.glider.layout import GliderLayout, glider_layout
+from common.cases.glider.mjcf import FUSELAGE_RADIUS, glider_xml
 from common.cases.glider.params import GliderParams
 
 _BODY, _JOINT, _GEOM = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM
@@ -161,9 +161,6 @@ class DesignFields:
     def _one_glider(self):
         """A one-glider model of the same tree (compiled once) for the per-glider constants."""
         if getattr(self, "_one", None) is None:
-            from common.cases.glider.layout import glider_layout
-            from common.cases.glider.mjcf import glider_xml
-
             one = mujoco.MjModel.from_xml_string(glider_xml([glider_layout(0.2, 10.0, self.params)], self.params))
             self._single = DesignFields(one, 1, self.params)
             # The batch's Jacobians are sparse from 60 dofs on (mjJAC_AUTO); so must the copy's be.

@@ -35,6 +35,7 @@ from common.cases.glider import kernel
 from common.cases.glider.batch import ThermalGliderBatch
 from common.cases.glider.params import GliderParams
 from common.cases.glider.space import check_designs
+from common.cases.glider.wing_modes import wing_modes
 
 @dataclass(frozen=True)
 class GlideTrim:
@@ -307,12 +308,15 @@ def linearise(model: _TrimModel, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
     model.residual(x)
     b, m, d = model.b, model.b.model, model.b.data
     nv = b._nv
-    q0, v0 = b._qpos()[0].copy(), b._qvel()[0].copy()
+    q0, v0 = d.qpos.copy(), b._qvel()[0].copy()
+    step = np.zeros(m.nv)  # the whole model's tangent vector: glider 0's rows, the rest zero
 
     def qacc(dq, dv):
         qpos = q0.copy()
-        mujoco.mj_integratePos(_one_glider_view(b), qpos, dq, 1.0)
-        b._qpos()[0], b._qvel()[0] = qpos, v0 + dv
+        step[:nv] = dq
+        mujoco.mj_integratePos(m, qpos, step, 1.0)
+        d.qpos[:] = qpos
+        b._qvel()[0] = v0 + dv
         mujoco.mj_forward(m, d)
         kernel.apply_section_loads(d.xmat, d.xpos, d.cvel, d.subtree_com, d.xfrc_applied, model.params.n_sections,
                                    b._sec_table, b._aero_table, model.command, 1.0e9, b.delta, model.wind,
@@ -344,16 +348,6 @@ def _roll_control(model: _TrimModel, x: np.ndarray, h: float = 1e-6) -> float:
     model.command[:] = trim
     model.residual(x)
     return (rates[0] - rates[1]) / (2 * h)
-
-
-def _one_glider_view(b: ThermalGliderBatch):
-    """A model of glider 0's tree alone, for mj_integratePos on its qpos (the batch's gliders share
-    one joint layout, so the first glider's joint types are every glider's)."""
-    if getattr(b, "_single_for_integration", None) is None:
-        from common.cases.glider.mjcf import glider_xml
-
-        b._single_for_integration = mujoco.MjModel.from_xml_string(glider_xml(b.layouts[:1], b.params))
-    return b._single_for_integration
 
 
 def roll_mode(s_ref: float, aspect_ratio: float, params: GliderParams | None = None,
@@ -405,8 +399,6 @@ def design_metrics(designs: np.ndarray, params: GliderParams | None = None, n_se
     """Every metric of METRICS (None where the design has no such trim or mode) for each design
     (k, 2): the glide polars batched (glide_polars), then each design's roll mode at its
     best-glide trim and its wing modes."""
-    from common.cases.glider.wing_modes import wing_modes
-
     p = params if params is not None else GliderParams()
     out = []
     for polar in glide_polars(designs, p, n_settings=n_settings):
