@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -36,6 +37,8 @@ def test_evaluate_command_prints_a_table_and_writes_every_return(short_run, tmp_
     result = evaluate(str(run_dir), "--episodes", "6", "--json", str(tmp_path / "out.json"))
     assert result.returncode == 0, result.stderr
     [row] = json.loads((tmp_path / "out.json").read_text())
+    # the run named from the JSON file's folder, not by this machine's absolute path
+    assert not Path(row["path"]).is_absolute() and (tmp_path / row["path"]).resolve() == run_dir.resolve()
     assert len(row["returns"]) == 6 and row["mean"] == np.mean(row["returns"])
     assert row["sem"] == np.std(row["returns"], ddof=1) / np.sqrt(6)
     assert f"| {summary['run']} | gmm | 0 |" in result.stdout and "| gmm | 1 |" in result.stdout

@@ -3,6 +3,7 @@ summary.json files), and one tiny real study through the CLI, run twice (the sec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -113,6 +114,17 @@ def test_run_state_refuses_directories_of_other_settings(tmp_path):
         run_state(gmm1)
 
 
+def test_run_state_takes_one_design_spelled_two_ways_as_the_same_and_refuses_another(tmp_path):
+    fixed0 = plan(SPEC, tmp_path)[1]
+    respelled = dataclasses.replace(fixed0.config, design="c=-0.20,k=0.50")  # same point, other text
+    make_run_dir(fixed0, checkpoint=True, config=respelled)
+    assert run_state(fixed0).action == "resume"
+    moved = dataclasses.replace(fixed0.config, design="k=0.5,c=-0.25")
+    make_run_dir(fixed0, checkpoint=True, config=moved)
+    with pytest.raises(StudyError, match="design='k=0.5,c=-0.25' there"):
+        run_state(fixed0)
+
+
 # --- the runner ---------------------------------------------------------------------------------
 
 def test_run_argv_is_the_coaegis_run_command(tmp_path):
@@ -219,6 +231,8 @@ def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     for rec in study["runs"]:
         cached = json.loads((out / "evaluations" / f"{rec['dir']}.json").read_text())
         assert cached["run"] == summaries[rec["dir"]]["run"] and len(cached["returns"]) == 4
+        # named from the cache's folder, so the study stays valid when moved or committed
+        assert cached["path"] == f"../{rec['dir']}" and (out / "evaluations" / cached["path"]).is_dir()
         assert rec["fresh_eval"] == {"episodes": 4, "mean": cached["mean"], "sem": cached["sem"]}
         assert f"| {rec['fresh_eval']['mean']:.2f} ± {rec['fresh_eval']['sem']:.2f} |" in md
     fixed_fresh = [r["fresh_eval"]["mean"] for r in study["runs"] if r["mode"] == "fixed"]

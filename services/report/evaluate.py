@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import tomllib
 from pathlib import Path
@@ -118,10 +119,16 @@ def cached_reevaluate(run_dir: str | Path, cache: str | Path, episodes: int) -> 
             cached = {}  # a damaged cache entry is flown again, never trusted
         if cached.get("run") == run_id and cached.get("episodes") == episodes and "returns" in cached:
             return cached
-    result = reevaluate(run_dir, episodes)
+    result = {**reevaluate(run_dir, episodes), "path": path_from(cache, run_dir)}
     cache.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(result) + "\n")
     return result
+
+
+def path_from(folder: str | Path, run_dir: str | Path) -> str:
+    """The run directory as a path relative to `folder`, where a record of it is written: a study
+    or sweep directory keeps naming its runs when it is moved, committed or cloned elsewhere."""
+    return os.path.relpath(Path(run_dir).resolve(), Path(folder).resolve())
 
 
 def _design_text(design: dict) -> str:
@@ -186,7 +193,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"Flown with case parameters {case_params} in place of the runs' own.\n")
     print(table(results))
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+        folder = Path(args.json).parent
+        Path(args.json).write_text(json.dumps([{**r, "path": path_from(folder, run)} for r, run in zip(results, args.runs)],
+                                              indent=1))
 
 
 if __name__ == "__main__":

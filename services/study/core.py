@@ -12,6 +12,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from coaegis.common.config import MODES, ConfigError, RunConfig, build_config, config_from_dict
 
 # What the study reads from summary.json; the learner writes them all at once, atomically, at the end.
@@ -169,7 +171,19 @@ def config_differences(run: PlannedRun) -> list[str]:
                          "remove the directory or choose another --out") from None
     ours = _flat(run.config.to_dict())
     return [f"{k}={theirs.get(k)!r} there, {ours.get(k)!r} here" for k in sorted(set(theirs) | set(ours))
-            if theirs.get(k) != ours.get(k)]
+            if theirs.get(k) != ours.get(k) and not (k == "design" and _same_design(run, theirs[k], ours[k]))]
+
+
+def _same_design(run: PlannedRun, theirs, ours) -> bool:
+    """Two design texts that name the same point ("aspect_ratio=4" and "aspect_ratio=4.0", or a
+    named design and its values) are one design: the run flies the parsed values, not the text."""
+    if not (isinstance(theirs, str) and isinstance(ours, str) and theirs and ours):
+        return False
+    try:
+        case = run.config.case_spec()
+        return bool(np.array_equal(case.parse_design(theirs), case.parse_design(ours)))
+    except (ConfigError, ValueError):
+        return False
 
 
 def run_state(run: PlannedRun) -> RunState:
