@@ -131,8 +131,15 @@ def test_reward_curve_aggregates_seeds_per_mode(study):
     assert len(ax.collections) == 2  # one band per mode
     gmm = next(line for line in ax.get_lines() if line.get_label().startswith("gmm"))
     both = [r for r in runs if r.mode == "gmm"]
-    mean = np.mean([r.metrics["mean_return_100"] for r in both], axis=0)
-    assert np.allclose(gmm.get_ydata(), mean)
+    # by hand: each update's mean over the episodes that ended in the last 2 x N_inner updates (N_inner = 1 here)
+    by_hand = []
+    for r in both:
+        n, mean_round = r.metrics["episodes_this_round"], r.metrics["mean_return_round"]
+        per = [sum(n[j] * mean_round[j] for j in range(max(0, i - 1), i + 1) if n[j] > 0)
+               / sum(n[j] for j in range(max(0, i - 1), i + 1)) for i in range(len(n))]
+        by_hand.append(per)
+    assert np.all(np.sum([r.metrics["episodes_this_round"] for r in both], axis=0) > 0)  # every point defined
+    assert np.allclose(gmm.get_ydata(), np.mean(by_hand, axis=0))
     uniform = next(line for line in ax.get_lines() if line.get_label().startswith("uniform"))
     assert gmm.get_color() != uniform.get_color()
     assert ax.get_xlabel() == "environment steps" and "return" in ax.get_ylabel()
@@ -183,7 +190,8 @@ def write_ppf_run(run_dir: Path) -> None:
     run_dir.mkdir(parents=True)
     (run_dir / "distribution.jsonl").write_text("".join(json.dumps(s) + "\n" for s in states))
     (run_dir / "config.toml").write_text('case = "ppf"\nmode = "gmm"\nseed = 3\ntotal_steps = 6144\n')
-    (run_dir / "metrics.csv").write_text("step,mean_return_100\n2048,-200\n4096,-150\n6144,-120\n")
+    (run_dir / "metrics.csv").write_text("step,episodes_this_round,mean_return_round\n2048,8,-200\n4096,8,-150\n"
+                                        "6144,8,-120\n")
     (run_dir / "summary.json").write_text(json.dumps({
         "run": "ppf-synthetic", "case": "ppf", "mode": "gmm", "seed": 3, "total_steps": 6144,
         "best_design": {"x_cg_w": -0.14, "k_alpha": 159.0, "k_beta": 11.5}, "best_eval_return": -90.0}))
@@ -215,7 +223,7 @@ def test_ppf_report_draws_critical_speeds_root_locus_and_the_pairwise_grid(tmp_p
 def test_glider_flight_path_needs_a_final_design_and_a_policy(tmp_path, capsys):
     run_dir = tmp_path / "glider"
     run_dir.mkdir()
-    (run_dir / "metrics.csv").write_text("step,mean_return_100\n100,1.0\n200,2.0\n")
+    (run_dir / "metrics.csv").write_text("step,episodes_this_round,mean_return_round\n100,3,1.0\n200,3,2.0\n")
     (run_dir / "summary.json").write_text(json.dumps({"run": "g", "case": "glider", "mode": "fixed", "seed": 0}))
     out = tmp_path / "out"
     code, _, err = report_here(capsys, str(run_dir), "--out", str(out))
@@ -237,7 +245,7 @@ def test_glider_runs_are_drawn_over_the_maps_of_analyse_glider_grid(tmp_path, ca
 
     run_dir = tmp_path / "glider"
     run_dir.mkdir()
-    (run_dir / "metrics.csv").write_text("step,mean_return_100\n100,1.0\n200,2.0\n")
+    (run_dir / "metrics.csv").write_text("step,episodes_this_round,mean_return_round\n100,3,1.0\n200,3,2.0\n")
     (run_dir / "summary.json").write_text(json.dumps({"run": "g", "case": "glider", "mode": "fixed", "seed": 0,
                                                       "best_design": {"s_ref": 0.24, "aspect_ratio": 17.25}}))
     rows = [{"s_ref": s, "aspect_ratio": a, **{name: s * a + k for k, name in enumerate(METRICS)}}
@@ -278,3 +286,21 @@ def test_a_report_names_no_directory_of_this_machine(study, tmp_path, monkeypatc
     md = (out / "report.md").read_text()
     assert base not in md and str(tmp_path) not in md
     assert "../" in md  # the run directories, relative to the report
+
+
+def test_smoothed_return_averages_whole_bursts_so_a_reset_burst_does_not_zigzag():
+    """Episodes that start together end in bursts: 120 at -800 every second update, 4 at +1000 in
+    between (the pattern of a gmm glider run, N_inner = 2). A fixed number of episodes zigzags with
+    period 2; whole outer iterations give one value throughout."""
+    counts = np.array([120, 4] * 10, float)
+    means = np.array([-800.0, 1000.0] * 10)
+    smooth = figures.smoothed_return(counts, means, window=4)
+    expected = (2 * 120 * -800 + 2 * 4 * 1000) / (2 * 124)
+    assert np.allclose(smooth[3:], expected)
+    last_100 = [np.mean(np.concatenate([np.full(int(c), m) for c, m in zip(counts[: i + 1], means[: i + 1])])[-100:])
+                for i in range(len(counts))]
+    # the fixed-count window does zigzag: all burst after a burst, 4 of the few and 96 of the burst after those
+    assert np.allclose(last_100[2::2], -800.0) and np.allclose(last_100[3::2], (4 * 1000 - 96 * 800) / 100)
+    # an update with no episode weighs nothing, and a window with none is NaN, not 0
+    gaps = figures.smoothed_return(np.array([0, 0, 2, 0]), np.array([np.nan, np.nan, 5.0, np.nan]), window=2)
+    assert np.isnan(gaps[:2]).all() and gaps[2:].tolist() == [5.0, 5.0]

@@ -76,13 +76,15 @@ class Report:
 
     # --- figures ---------------------------------------------------------------------------
     def reward(self) -> None:
-        with_metrics = [r for r in self.runs if "mean_return_100" in r.metrics]
+        with_metrics = [r for r in self.runs if figures.run_curve(r) is not None]
         if not with_metrics:
-            self.notes.append("reward curve skipped: no run has a metrics.csv with mean_return_100")
+            self.notes.append("reward curve skipped: no run has a metrics.csv with episodes_this_round "
+                              "and mean_return_round")
             return
         self.add("Reward curve", figures.reward_figure(with_metrics), "reward.png",
-                 "Mean episode return (last 100 episodes) vs environment steps; runs of one mode aggregated over "
-                 "seeds as mean ± 1 standard deviation.")
+                 f"Mean return of the episodes that ended in the last {figures.SMOOTHING_EPOCHS} outer iterations "
+                 "(whole outer iterations, because gmm and uniform reset every slot at each one), vs environment "
+                 "steps; runs of one mode aggregated over seeds as mean ± 1 standard deviation.")
 
     def landscapes(self, steps: list[int] | None) -> None:
         for run in self.runs:

@@ -55,41 +55,81 @@ def _footer(fig: Figure, text: str) -> None:
 
 # --- reward curves ---------------------------------------------------------------------------
 
-def reward_figure(runs: list[RunData], metric: str = "mean_return_100") -> Figure:
-    """Mean episode return vs steps; runs of the same case and mode are aggregated over seeds
-    (mean line, ±1 standard deviation band), each mode in its own colour."""
+SMOOTHING_EPOCHS = 2
+"""Outer iterations averaged into each point of the reward curve."""
+
+
+def smoothing_rounds(run: RunData) -> int:
+    """PPO updates per point of the reward curve: whole outer iterations (N_inner updates each).
+
+    gmm and uniform give every slot a new design at each outer iteration, so the episodes of all
+    slots start together and most end in the same update; a window of a fixed number of
+    episodes (mean_return_100) then alternates between that burst and the few episodes that end
+    between bursts, and zigzags with a period of N_inner updates that says nothing about learning.
+    A window of whole outer iterations always holds complete bursts."""
+    return SMOOTHING_EPOCHS * max(1, int(run.config.get("n_inner", 1)))
+
+
+def smoothed_return(episodes: np.ndarray, mean_returns: np.ndarray, window: int) -> np.ndarray:
+    """At each update, the mean return of every episode that ended in the last `window` updates:
+    the per-update means weighted by their episode counts (an update with no episode weighs
+    nothing); NaN while the window holds no episode."""
+    counts = np.nan_to_num(np.asarray(episodes, np.float64))
+    totals = counts * np.where(counts > 0, np.nan_to_num(np.asarray(mean_returns, np.float64)), 0.0)
+    n = np.convolve(counts, np.ones(window))[: counts.size]
+    total = np.convolve(totals, np.ones(window))[: counts.size]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.where(n > 0, n, 1.0), np.nan)
+
+
+def run_curve(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
+    """(steps, smoothed return) of one run, or None when its metrics.csv lacks the per-update episode columns."""
+    m = run.metrics
+    if not all(k in m and m[k].size for k in ("step", "episodes_this_round", "mean_return_round")):
+        return None
+    y = smoothed_return(m["episodes_this_round"], m["mean_return_round"], smoothing_rounds(run))
+    keep = np.isfinite(y)
+    return m["step"][keep], y[keep]
+
+
+def reward_figure(runs: list[RunData]) -> Figure:
+    """Smoothed mean episode return vs steps (run_curve); runs of the same case and mode are
+    aggregated over seeds (mean line, ±1 standard deviation band), each mode in its own colour."""
     fig = Figure(figsize=REWARD_SIZE, dpi=DPI)
     ax = fig.add_axes((0.09, 0.14, 0.88, 0.78))
-    groups: dict[tuple[str, str], list[RunData]] = defaultdict(list)
+    groups: dict[tuple[str, str], list[tuple[RunData, np.ndarray, np.ndarray]]] = defaultdict(list)
     for run in runs:
-        if metric in run.metrics and run.metrics["step"].size:
-            groups[(run.case, run.mode)].append(run)
+        curve = run_curve(run)
+        if curve is not None and curve[0].size:
+            groups[(run.case, run.mode)].append((run, *curve))
     cases = sorted({case for case, _ in groups})
     for i, ((case, mode), members) in enumerate(sorted(groups.items())):
         colour = MODE_COLOURS.get(mode, COMPONENT_COLOURS[i % len(COMPONENT_COLOURS)])
-        seeds = ", ".join(str(r.seed) for r in members)
+        seeds = ", ".join(str(r.seed) for r, _, _ in members)
         label = f"{mode}" + (f" ({case})" if len(cases) > 1 else "") + f" — {len(members)} seed(s): {seeds}"
         if len(members) == 1:
-            r = members[0]
-            ax.plot(r.metrics["step"], r.metrics[metric], color=colour, lw=2, label=label)
+            _, x, y = members[0]
+            ax.plot(x, y, color=colour, lw=2, label=label)
             continue
-        lo = max(float(r.metrics["step"].min()) for r in members)
-        hi = min(float(r.metrics["step"].max()) for r in members)
-        grid = np.unique(np.concatenate([r.metrics["step"] for r in members]))
+        lo = max(float(x.min()) for _, x, _ in members)
+        hi = min(float(x.max()) for _, x, _ in members)
+        grid = np.unique(np.concatenate([x for _, x, _ in members]))
         grid = grid[(grid >= lo) & (grid <= hi)]
         if grid.size == 0:
             continue
-        ys = np.stack([np.interp(grid, r.metrics["step"], r.metrics[metric]) for r in members])
+        ys = np.stack([np.interp(grid, x, y) for _, x, y in members])
         mean, std = ys.mean(axis=0), ys.std(axis=0)
         ax.plot(grid, mean, color=colour, lw=2, label=label + " (mean)")
         ax.fill_between(grid, mean - std, mean + std, color=colour, alpha=0.25, lw=0, label=f"{mode} ±1 std")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean episode return (last 100 episodes)")
+    windows = sorted({smoothing_rounds(r) for ms in groups.values() for r, _, _ in ms})
+    ax.set_ylabel(f"mean episode return (episodes of the last {SMOOTHING_EPOCHS} outer iterations)")
     ax.set_title(f"Reward curve — case {', '.join(cases) or '?'}")
     ax.grid(True, alpha=0.3)
     if groups:
         ax.legend(loc="lower right", fontsize=9)
-    _footer(fig, "runs: " + "; ".join(r.run_id for r in runs))
+    _footer(fig, f"smoothing: {'/'.join(map(str, windows)) or '?'} PPO updates; runs: "
+            + "; ".join(r.run_id for r in runs))
     return fig
 
 
