@@ -3,7 +3,6 @@ compose cluster): ports, bounded waits, child processes that are always stopped.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import signal
@@ -13,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from coaegis.services.launcher.supervisor import die_with_parent
+
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router.json5"
 # The short study of tests/test_local_run.py: warm start, mixture updates and a prune in 8 rounds.
@@ -20,16 +21,9 @@ SHORT = {"n_env": 8, "n_design": 4, "n_inner": 1, "n_freeze": 1, "n_prune": 2, "
          "checkpoint_every": 3, "total_steps": 16384}
 
 
-try:  # loaded here, not in the forked child (where this process's other threads may hold locks)
-    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
-except OSError:
-    _LIBC = None
-
-
 def _die_with_parent() -> None:
-    """Children get SIGKILL if the test process dies, so none outlives a killed test run."""
-    if _LIBC is not None:
-        _LIBC.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    """Children get SIGKILL, not the launcher's SIGTERM, if the test process dies: none outlives a killed test run."""
+    die_with_parent(signal.SIGKILL)
 
 
 def free_port() -> int:

@@ -31,10 +31,11 @@ except OSError:
     _LIBC = None
 
 
-def die_with_parent() -> None:
-    """Children get SIGTERM if the launcher itself is killed, so no orphan keeps a run alive."""
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Run in the child before exec: it gets `sig` when its parent dies. SIGTERM (the launcher's
+    default) lets a service checkpoint and leave, so no orphan keeps a run alive."""
     if _LIBC is not None:
-        _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        _LIBC.prctl(PR_SET_PDEATHSIG, sig)
 
 
 @dataclass(frozen=True)
