@@ -152,3 +152,60 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     scores = [float(synthetic_return(space.normalise(m))) for m in finals]
     assert summary["best_eval_return"] == pytest.approx(float(synthetic_return(space.normalise(best))), rel=1e-9)
     assert summary["best_eval_return"] == pytest.approx(max(scores), rel=1e-9)
+
+
+@pytest.mark.timeout(240)  # its waits: the load generator's exit 90 s, the probe token 20 s
+def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
+    """As real workers: a token only after the first weights show the run's case. Load generated
+    for the pitch-plunge-flap case against an smd learner exits 3 having received weights, and
+    no worker token ever appears (a probe token from this test shows the watch would see one)."""
+    import zenoh
+
+    from coaegis.services.bus import zenoh_config
+    from coaegis.services.keys import Keys
+
+    smd = build_config("smd", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 4})
+    ppf = build_config("ppf", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 4})
+    (tmp_path / "smd.toml").write_text(to_toml(smd))
+    (tmp_path / "ppf.toml").write_text(to_toml(ppf))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--run", "other", "--connect", endpoint, "--zenoh-mode", "client"]
+    keys = Keys("other")
+    procs = Procs(tmp_path / "logs")
+    py = [sys.executable, "-m"]
+    tokens, session = [], None
+    try:
+        procs.start("router", py + ["coaegis.services.cli", "router", "--listen", endpoint])
+        wait_for(lambda: _can_open(endpoint), 30, "the router")
+        session = zenoh.open(zenoh_config([endpoint], mode="client"))
+        watch = session.liveliness().declare_subscriber(
+            keys.live_workers, lambda s: tokens.append((str(s.kind), str(s.key_expr))), history=True)
+        probe = session.liveliness().declare_token(keys.live_worker("probe"))
+        wait_for(lambda: any(k.endswith("/probe") for _, k in tokens), 20, "the probe token")
+        procs.start("learner", py + ["coaegis.services.learner", *common, "--config", str(tmp_path / "smd.toml"),
+                                     "--run-dir", str(tmp_path / "run")])
+        procs.start("loadgen", py + ["coaegis.services.loadgen", *common, "--config", str(tmp_path / "ppf.toml"),
+                                     "--count", "3", "--stats", str(tmp_path / "loadgen.json")])
+        assert procs.wait("loadgen", timeout=90) == 3, procs.logs()
+        stats = json.loads((tmp_path / "loadgen.json").read_text())
+        assert stats["weights_received"] >= 1 and stats["fragments_sent"] == 0
+        assert "case is not the run's" in (tmp_path / "logs" / "loadgen.log").read_text()
+        assert [k for _, k in tokens if not k.endswith("/probe")] == []
+        probe.undeclare()
+        watch.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        procs.stop_all()
+
+
+def _can_open(endpoint: str) -> bool:
+    import zenoh
+
+    from coaegis.services.bus import zenoh_config
+
+    try:
+        zenoh.open(zenoh_config([endpoint], mode="client")).close()
+        return True
+    except zenoh.ZError:
+        return False

@@ -2,11 +2,12 @@
 
     coaegis loadgen --run ID --config FILE --count 64 [--sessions each|one] --connect tcp/HOST:7447
 
-Each synthetic worker (see core.py) holds a liveliness token like a real worker and answers
-rounds and evaluation requests over the real keys and messages; with `--sessions each`
+Each synthetic worker (see core.py) holds a liveliness token like a real worker, declared as a
+real worker declares it, once the first weights show the run's case is ours (another case: no
+token, exit 3), and answers rounds and evaluation requests over the real keys and messages; with `--sessions each`
 (default) every worker has its own Zenoh session, as separate machines would, so the router
 and the learner see `count` links, each receiving its own copy of every weights and round
-message. Weights are received but not decoded: a synthetic worker runs no policy.
+message. Weights are decoded once, to check the case; a synthetic worker runs no policy.
 
 On exit (a stop message from the learner, SIGTERM or SIGINT) it writes --stats FILE (JSON):
 what was received and sent, and the time spent making and putting fragments.
@@ -24,12 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from coaegis.common import messages
+from coaegis.common.cases import identity_differences
 from coaegis.common.atomic_io import atomic_write_text
 from coaegis.common.config import RunConfig
 from coaegis.services.bus import undeclare_all, zenoh_config
 from coaegis.services.keys import Keys, check_chunk
 from coaegis.services.loadgen.core import SyntheticWorker
-from coaegis.services.runtime import StopFlag, join_local_run, load_config, service_arguments, setup_logging
+from coaegis.services.runtime import EXIT_FATAL, StopFlag, join_local_run, load_config, service_arguments, setup_logging
 
 log = logging.getLogger("coaegis.loadgen")
 MAX_COUNT = 4096
@@ -42,7 +44,7 @@ class LoadGenerator:
         import zenoh
 
         self.keys = Keys(run_id)
-        case = config.case_spec()
+        case = self.case = config.case_spec()
         ids = [check_chunk(f"{prefix}-{i:04d}", "worker id") for i in range(count)]
         self.workers = [SyntheticWorker(w, config, case, seed=config.seed * 100_003 + i) for i, w in enumerate(ids)]
         self.inbox: queue.Queue = queue.Queue(maxsize=inbox_size)
@@ -73,8 +75,7 @@ class LoadGenerator:
             for key, kind in ((self.keys.weights, "weights"), (self.keys.round, "round"),
                               (self.keys.eval_request, "eval_request"), (self.keys.control, "control")):
                 self._entities.append(session.declare_subscriber(key, self._callback(s, kind)))
-            for w in self.members[s]:
-                self._entities.append(session.liveliness().declare_token(self.keys.live_worker(w.worker_id)))
+        self.joined = [False] * n_sessions  # a session's tokens come with its first weights of our case
         self.stats["sessions"] = n_sessions
         self.stop = StopFlag()
         self.exit_code: int | None = None
@@ -107,6 +108,8 @@ class LoadGenerator:
         if kind == "weights":
             self.stats["weights_received"] += 1
             self.stats["weights_bytes"] += len(payload)
+            if not self.joined[session_index]:
+                self.join(session_index, payload)
             return
         msg = self._decode(kind, payload)
         if msg is None:
@@ -147,6 +150,22 @@ class LoadGenerator:
                 if result is not None:
                     session.put(self.keys.eval_result(w.worker_id), messages.encode("eval_result", result))
                     self.stats["eval_results_sent"] += 1
+
+    def join(self, session_index: int, payload: bytes) -> None:
+        """As a real worker joins: the weights' case must be ours, then the session's workers
+        declare their tokens (the learner assigns slots from those); another case: exit, unseen."""
+        msg = self._decode("weights", payload)
+        if msg is None:
+            return
+        differences = identity_differences(msg["case"], self.case.identity())
+        if differences:
+            log.error("refused: these synthetic workers' case is not the run's: %s", "; ".join(differences))
+            self.exit_code = EXIT_FATAL
+            return
+        session = self.sessions[session_index]
+        for w in self.members[session_index]:
+            self._entities.append(session.liveliness().declare_token(self.keys.live_worker(w.worker_id)))
+        self.joined[session_index] = True
 
     def run(self) -> int:
         while self.exit_code is None and not self.stop.set:
