@@ -191,12 +191,16 @@ def _decode_round(m: dict) -> dict:
     assigned = np.concatenate(list(assignment.values())) if assignment else np.zeros(0, np.int32)
     if len(np.unique(assigned)) != assigned.size:
         raise MessageError("out_of_range", "assignment: a slot is assigned to more than one worker")
+    waiting_for = _list(m, "waiting_for", max_len=len(assignment))
+    if not all(isinstance(w, str) and w in assignment for w in waiting_for) or len(set(waiting_for)) != len(waiting_for):
+        raise MessageError("out_of_range", "waiting_for: each entry must be a distinct worker of the assignment")
     return {
         "version": _int(m, "version"),
         "incarnation": _str(m, "incarnation", max_len=64),
         "revision": _int(m, "revision"),
         "n_steps": _int(m, "n_steps", 1, 1_000_000),
         "assignment": assignment,
+        "waiting_for": waiting_for,
         "allocation": allocation,
     }
 

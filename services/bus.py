@@ -14,7 +14,7 @@ import logging
 import queue
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -55,6 +55,7 @@ class Event:
     payload: bytes | None = None
     alive: bool = True
     query: Any = None
+    received: float = field(default_factory=time.monotonic)  # when it arrived (monotonic s), not when handled
 
 
 class RateLimitedLog:

@@ -229,11 +229,15 @@ def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
     for core in workers.values():
         core.handle_weights(weights)
     plan = learner.plan_round(["a", "b"], optimiser.new_allocation(0))
+    assert plan["waiting_for"] == ["a", "b"]
     [(piece, _)] = workers["a"].handle_round(plan)
     learner.add_fragment(piece)
     assert learner.missing_workers() == ["b"]
+    # put again while it waits, the round asks only b: a's fragment is in
+    assert learner.round_message()["waiting_for"] == ["b"] and learner.round_message()["revision"] == 0
     revised = learner.reassign(["a"])  # b is gone before sending anything
     assert revised["revision"] == 1 and revised["assignment"]["a"].tolist() == [0, 1, 2, 3]
+    assert revised["waiting_for"] == ["a"]  # b's slots are a's now, and not in yet
     pieces = workers["a"].handle_round(revised)
     assert [p[0]["slots"].tolist() for p in pieces] == [[0, 1], [2, 3]]  # the old piece again, and the new one
     learner.add_fragment(pieces[1][0])

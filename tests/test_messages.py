@@ -511,6 +511,13 @@ def _many_tensors(m):
 DETAILED = [
     C("round", _two_workers_one_slot, "out_of_range", "a slot is assigned to more than one worker",
       id="round-slot-given-to-two-workers"),
+    C("round", put("waiting_for", ["w1", "stranger"]), "out_of_range", "waiting_for: each entry must be",
+      id="round-waiting-for-a-worker-without-slots"),
+    C("round", put("waiting_for", ["w1", "w1"]), "out_of_range", "waiting_for: each entry must be",
+      id="round-waiting-for-one-worker-twice"),
+    C("round", put("waiting_for", "w1"), "bad_type", "waiting_for: expected a list", id="round-waiting-for-str"),
+    C("round", put("waiting_for", [1]), "out_of_range", "waiting_for: each entry must be",
+      id="round-waiting-for-an-int"),
     C("fragment", _episode_of_a_foreign_slot, "out_of_range", "an episode of a slot not in this fragment",
       id="fragment-episode-of-a-foreign-slot"),
     C("weights", _many_tensors, "bad_shape", "expected 1..256 named tensors", id="weights-257-tensors"),

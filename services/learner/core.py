@@ -77,7 +77,8 @@ class LearnerCore:
                    for f, v in self.epoch_episodes.items()}}
 
     def plan_round(self, workers: list[str], allocation: dict) -> dict:
-        """The round message: steps per slot, the allocation in force, the slot assignment."""
+        """The round message: steps per slot, the allocation in force, the slot assignment, and
+        the workers it waits for (here all of them; see round_message)."""
         if not workers:
             raise ValueError("no live workers to assign slots to")
         if allocation["n_env"] != self.config.n_env:
@@ -90,6 +91,7 @@ class LearnerCore:
             "version": self.version, "incarnation": self.incarnation, "revision": 0,
             "n_steps": self.config.round_steps(self.version),
             "assignment": dict(self.assignment),
+            "waiting_for": sorted(self.assignment),
             "allocation": {"epoch": allocation["epoch"], "valid_from_version": allocation["valid_from_version"],
                            "n_env": allocation["n_env"], "designs": allocation["designs"],
                            "components": allocation["components"]},
@@ -116,7 +118,17 @@ class LearnerCore:
         self.assignment = revised
         for w, slots in revised.items():
             self.ever_assigned.setdefault(w, set()).update(slots.tolist())
+        plan["waiting_for"] = self.missing_workers()
         return plan
+
+    def round_message(self) -> dict:
+        """The round in progress as it is put again while it waits: `waiting_for` names only the
+        workers with a slot not yet in the batch, so those whose fragments are in do not send
+        them again (the learner would reject every copy as a duplicate)."""
+        if self.plan is None:
+            raise RuntimeError("no round in progress")
+        self.plan["waiting_for"] = self.missing_workers()
+        return self.plan
 
     def add_fragment(self, frag: dict) -> None:
         """Accept a piece of the current round or raise FragmentRejected with a reason."""

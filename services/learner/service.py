@@ -169,6 +169,7 @@ class LearnerService:
             wait.check()
             if time.monotonic() >= resend_at:
                 self.bus.put_bytes(keys.weights, self.weights_payload)
+                self.round_payload = messages.encode("round", self.core.round_message())
                 self.bus.put_bytes(keys.round, self.round_payload)
                 resend_at = time.monotonic() + 5.0
             event = self.next_event(timeout=0.05)

@@ -120,6 +120,8 @@ class LoadGenerator:
         elif kind == "round":
             self.stats["rounds_received"] += 1
             for w in self.members[session_index]:
+                if w.worker_id not in msg["waiting_for"]:  # its fragments are in: as a real worker, send none
+                    continue
                 t0 = time.perf_counter()
                 fragments = w.handle_round(msg)
                 blobs = []

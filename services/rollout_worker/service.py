@@ -39,6 +39,7 @@ class WorkerService:
         self.bus, self.worker_id = bus, worker_id
         self.core = WorkerCore(worker_id, config, config.case_spec())
         self.pending_round: dict | None = None
+        self.answered: tuple | None = None  # (incarnation, version, revision, monotonic s) of our last fresh answer
         self.pending_eval: dict | None = None
         self.learner_seen = False
         self.live_learners: set[str] = set()  # incarnations whose liveliness token is up
@@ -67,7 +68,18 @@ class WorkerService:
         msg = self.bus.decode(event)
         if msg is None:
             return
+        if event.kind == "round" and self.is_echo(msg, event.received):
+            return
         self.dispatch(event.kind, msg)
+
+    def is_echo(self, msg: dict, received: float) -> bool:
+        """A repeat of the round we last answered that arrived before our answer went out: the
+        learner put it before it could have our fragments, so it is no sign they were lost (it
+        re-puts a waiting round every 5 s, and one glider round takes longer). Answering it would
+        only send them twice; if they were lost, the next repeat comes after and is answered."""
+        last = self.answered
+        return last is not None and last[:3] == (msg["incarnation"], msg["version"], msg["revision"]) \
+            and received < last[3]
 
     def see_learner_token(self, event: Event) -> None:
         incarnation = self.bus.keys.incarnation_from_key(event.key)
@@ -135,16 +147,22 @@ class WorkerService:
 
     def try_work(self) -> None:
         keys = self.bus.keys
+        if self.pending_round is not None and self.worker_id not in self.pending_round["waiting_for"]:
+            self.pending_round = None  # the learner has every slot of ours (or we have none this round)
         if self.pending_round is not None:
-            outputs = self.core.handle_round(self.pending_round)
-            if outputs is not None or self.pending_round["incarnation"] != self.core.incarnation \
-                    or self.pending_round["version"] < self.core.policy_version:
+            msg = self.pending_round
+            before = len(self.core.done.get(msg["version"], ()))
+            outputs = self.core.handle_round(msg)
+            if outputs is not None or msg["incarnation"] != self.core.incarnation \
+                    or msg["version"] < self.core.policy_version:
                 self.pending_round = None  # done, or superseded
             with self.core.clock.timing("send"):
                 for fragment, episodes in outputs or []:
                     for ep in episodes:  # for monitors; the learner gets them inside the fragment
                         self.bus.put(keys.episode(self.worker_id), "episode", ep, droppable=True)
                     self.bus.put(keys.fragment(self.worker_id), "fragment", fragment)
+            if len(self.core.done.get(msg["version"], ())) > before:  # stepped slots, not only re-sent
+                self.answered = (msg["incarnation"], msg["version"], msg["revision"], time.monotonic())
         if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
             request, self.pending_eval = self.pending_eval, None
             result = self.core.handle_eval(request)
