@@ -62,6 +62,19 @@ def pump(service, until, timeout: float = WAIT_S) -> None:
             service.handle(event)
 
 
+def put_until(worker, learner: Bus, kind: str, msg: dict, until, what: str) -> None:
+    """Put `msg` again and again (the worker's subscription may not have reached the learner's
+    session yet) and let the worker handle what comes, until `until()`."""
+    deadline = time.monotonic() + WAIT_S
+    while not until():
+        assert time.monotonic() < deadline, f"the worker never {what}"
+        learner.put(getattr(learner.keys, kind), kind, msg)
+        pump(worker, lambda: True, 0.2)
+        event = worker.bus.next_event(timeout=0.2)
+        if event is not None:
+            worker.handle(event)
+
+
 def weights(core: LearnerCore, incarnation: str | None = None, version: int | None = None) -> dict:
     msg = core.weights_message()
     if incarnation is not None:
@@ -79,14 +92,7 @@ def test_a_worker_follows_only_the_live_learner(buses):
     learner = connect()
     forger = connect()
     # weights that overtake their learner's token are held, and adopted once it is up
-    deadline = time.monotonic() + WAIT_S
-    while "weights" not in worker.held:  # (until the worker's subscription has reached the learner)
-        assert time.monotonic() < deadline, "the worker never received the weights"
-        learner.put(learner.keys.weights, "weights", weights(core))
-        pump(worker, lambda: True, 0.2)
-        event = worker.bus.next_event(timeout=0.2)
-        if event is not None:
-            worker.handle(event)
+    put_until(worker, learner, "weights", weights(core), lambda: "weights" in worker.held, "received the weights")
     assert worker.core.policy_version == -1
     learner.declare_token(learner.keys.live_learner(core.incarnation))
     pump(worker, lambda: worker.core.policy_version == 0)
@@ -122,13 +128,7 @@ def test_with_two_learner_tokens_a_worker_follows_neither_and_gives_up(buses):
     learner_a.declare_token(learner_a.keys.live_learner(a.incarnation))
     learner_b.declare_token(learner_b.keys.live_learner(b.incarnation))
     pump(worker, lambda: len(worker.live_learners) == 2)
-    deadline = time.monotonic() + WAIT_S
-    while "weights" not in worker.held:
-        assert time.monotonic() < deadline
-        learner_a.put(learner_a.keys.weights, "weights", weights(a))
-        event = worker.bus.next_event(timeout=0.2)
-        if event is not None:
-            worker.handle(event)
+    put_until(worker, learner_a, "weights", weights(a), lambda: "weights" in worker.held, "received the weights")
     assert worker.core.policy_version == -1  # adopted neither
     started = time.monotonic()
     assert worker.run() == 1  # and stops, saying why (the log)

@@ -11,7 +11,7 @@ from coaegis.common.cases import get_case
 from coaegis.services.learner.core import LearnerCore
 from coaegis.services.rollout_worker.service import WorkerService
 
-from test_one_learner import WAIT_S, _allocation, buses, pump, small_config, weights  # noqa: F401 (fixture)
+from test_one_learner import WAIT_S, _allocation, buses, pump, put_until, small_config, weights  # noqa: F401
 
 
 def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # noqa: F811
@@ -23,15 +23,18 @@ def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # 
     learner.subscribe(learner.keys.fragment("*"), "fragment")
     learner.declare_token(learner.keys.live_learner(core.incarnation))
     pump(worker, lambda: core.incarnation in worker.live_learners)
-    deadline = time.monotonic() + WAIT_S
-    while worker.core.policy_version != 0:  # until the worker's subscription has reached us
-        assert time.monotonic() < deadline, "the worker never adopted the weights"
-        learner.put(learner.keys.weights, "weights", weights(core))
-        pump(worker, lambda: True, 0.2)
-        event = worker.bus.next_event(timeout=0.2)
-        if event is not None:
-            worker.handle(event)
+    put_until(worker, learner, "weights", weights(core), lambda: worker.core.policy_version == 0, "adopted the weights")
     fragments = []
+
+    def deliver(*rounds: dict) -> None:
+        """Put the round messages, wait until all are in the worker's inbox, then let it handle them in order."""
+        for msg in rounds:
+            learner.put(learner.keys.round, "round", msg)
+        deadline = time.monotonic() + WAIT_S
+        while worker.bus.inbox.qsize() < len(rounds):
+            assert time.monotonic() < deadline, f"{worker.bus.inbox.qsize()} of {len(rounds)} round messages arrived"
+            time.sleep(0.01)
+        pump(worker, lambda: worker.bus.inbox.qsize() == 0)
 
     def collect(n: int) -> None:
         deadline = time.monotonic() + WAIT_S
@@ -54,36 +57,19 @@ def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # 
     assert plan["waiting_for"] == ["w1", "w2"]
     # the round and a repeat, both in the worker's inbox before it starts on the first: the
     # repeat was put before the learner could have the answer
-    learner.put(learner.keys.round, "round", plan)
-    learner.put(learner.keys.round, "round", core.round_message())
-    deadline = time.monotonic() + WAIT_S
-    while worker.bus.inbox.qsize() < 2:
-        assert time.monotonic() < deadline, "the two round messages never arrived"
-        time.sleep(0.01)
-    pump(worker, lambda: worker.bus.inbox.qsize() == 0)
+    deliver(plan, core.round_message())
     collect(1)
     settle()
     assert fragments[0]["worker"] == "w1" and fragments[0]["version"] == 0
     # a repeat after the answer, still waiting for w1 (as if its fragment were lost): sent again
-    learner.put(learner.keys.round, "round", core.round_message())
-    deadline = time.monotonic() + WAIT_S
-    while worker.bus.inbox.qsize() < 1:
-        assert time.monotonic() < deadline, "the repeat never arrived"
-        time.sleep(0.01)
-    pump(worker, lambda: worker.bus.inbox.qsize() == 0)
+    deliver(core.round_message())
     collect(2)
     assert fragments[1]["slots"].tolist() == fragments[0]["slots"].tolist()
     # once the learner has w1's slots its repeat waits for w2 only, and w1 sends nothing ...
     core.add_fragment(fragments[0])
     assert core.round_message()["waiting_for"] == ["w2"]
-    learner.put(learner.keys.round, "round", core.round_message())
     # ... shown by a repeat put after it that does ask w1 (handled in order): one fragment, not two
-    learner.put(learner.keys.round, "round", {**core.round_message(), "waiting_for": ["w1", "w2"]})
-    deadline = time.monotonic() + WAIT_S
-    while worker.bus.inbox.qsize() < 2:
-        assert time.monotonic() < deadline, "the two repeats never arrived"
-        time.sleep(0.01)
-    pump(worker, lambda: worker.bus.inbox.qsize() == 0)
+    deliver(core.round_message(), {**core.round_message(), "waiting_for": ["w1", "w2"]})
     collect(3)
     settle()
     assert len(fragments) == 3
