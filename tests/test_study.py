@@ -331,6 +331,7 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     land = json.loads((sweep / "sweep.json").read_text())["landscape"]
     assert rec["retrain"]["near_optimal"] == near_optimal(land, again["mean"], again["sem"])
     assert study["near_optimal"]["gmm"]["judged"] == 2 and rec["retrain"]["seeds"] == 1
+    assert study["sweep"]["dir"] == "../sweep"  # named from the study, not as typed on the command line
     md = (out / "study.md").read_text()
     assert "## Near-optimal designs" in md and f"{again['mean']:.1f} ± {again['sem']:.1f}" in md
     # a second invocation retrains nothing

@@ -169,7 +169,9 @@ def run_study(argv: list[str]) -> int:
             return code
     result = aggregate.aggregate(spec, runs, records)
     if landscape is not None:
-        result["sweep"] = landscape
+        from coaegis.services.report.evaluate import path_from
+
+        result["sweep"] = {**landscape, "dir": path_from(out, landscape["dir"])}  # as the study names it
         result["near_optimal"] = retrain.near_optimal_counts(records, spec.modes)
     finished = [r.run_dir for r, rec in zip(runs, records) if rec["status"] == "finished"]
     result["figures"], result["notes"] = write_report(finished, out) if finished else ([], ["no finished run"])
