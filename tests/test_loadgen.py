@@ -15,7 +15,7 @@ from coaegis.common.config import build_config, to_toml
 from coaegis.services.learner.core import FragmentRejected, LearnerCore
 from coaegis.services.loadgen.core import PEAK, SyntheticWorker, synthetic_return
 
-from _cluster import Procs, free_port, wait_for
+from _cluster import Procs, free_port, port_open, wait_for
 
 
 def wire(kind: str, fields: dict) -> dict:
@@ -168,7 +168,8 @@ def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
     ppf = build_config("ppf", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 4})
     (tmp_path / "smd.toml").write_text(to_toml(smd))
     (tmp_path / "ppf.toml").write_text(to_toml(ppf))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     common = ["--run", "other", "--connect", endpoint, "--zenoh-mode", "client"]
     keys = Keys("other")
     procs = Procs(tmp_path / "logs")
@@ -176,7 +177,7 @@ def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
     tokens, session = [], None
     try:
         procs.start("router", py + ["coaegis.services.cli", "router", "--listen", endpoint])
-        wait_for(lambda: _can_open(endpoint), 30, "the router")
+        wait_for(lambda: port_open("127.0.0.1", port), 30, "the router")
         session = zenoh.open(zenoh_config([endpoint], mode="client"))
         watch = session.liveliness().declare_subscriber(
             keys.live_workers, lambda s: tokens.append((str(s.kind), str(s.key_expr))), history=True)
@@ -198,14 +199,3 @@ def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
             session.close()
         procs.stop_all()
 
-
-def _can_open(endpoint: str) -> bool:
-    import zenoh
-
-    from coaegis.services.bus import zenoh_config
-
-    try:
-        zenoh.open(zenoh_config([endpoint], mode="client")).close()
-        return True
-    except zenoh.ZError:
-        return False

@@ -78,8 +78,7 @@ def smoothed_return(episodes: np.ndarray, mean_returns: np.ndarray, window: int)
     totals = counts * np.where(counts > 0, np.nan_to_num(np.asarray(mean_returns, np.float64)), 0.0)
     n = np.convolve(counts, np.ones(window))[: counts.size]
     total = np.convolve(totals, np.ones(window))[: counts.size]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, total / np.where(n > 0, n, 1.0), np.nan)
+    return np.where(n > 0, total / np.maximum(n, 1.0), np.nan)
 
 
 def run_curve(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
