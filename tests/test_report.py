@@ -15,7 +15,7 @@ import pytest
 
 from coaegis.services.report import figures
 from coaegis.services.report.cli import main as report_main
-from coaegis.services.report.data import load_run
+from coaegis.services.report.data import RunData, load_run
 
 TINY = ["--workers", "1", "--no-progress", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
         "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=2", "--total-steps", "8192"]
@@ -304,3 +304,26 @@ def test_smoothed_return_averages_whole_bursts_so_a_reset_burst_does_not_zigzag(
     # an update with no episode weighs nothing, and a window with none is NaN, not 0
     gaps = figures.smoothed_return(np.array([0, 0, 2, 0]), np.array([np.nan, np.nan, 5.0, np.nan]), window=2)
     assert np.isnan(gaps[:2]).all() and gaps[2:].tolist() == [5.0, 5.0]
+
+
+def test_run_curve_ends_at_the_last_update_that_reported_an_episode():
+    """A gmm run stops inside an outer iteration: its last two updates report no episode. A window
+    of four updates ending there holds two bursts and one update between them, then one and one,
+    and the curve would jump; it ends where the episodes do, on a whole window."""
+    counts = np.array([120, 4] * 6 + [0, 0], float)
+    means = np.concatenate([np.array([-800.0, 1000.0] * 6), [np.nan, np.nan]])
+    steps = np.arange(1, counts.size + 1) * 65536
+    run = RunData(path=Path("r"), run_id="r", case="glider", mode="gmm", seed=0, total_steps=int(steps[-1]),
+                  config={"n_inner": 2}, metrics={"step": steps, "episodes_this_round": counts,
+                                                  "mean_return_round": means})
+    x, y = figures.run_curve(run)
+    assert x[-1] == steps[11]  # the last update with episodes
+    whole = (2 * 120 * -800 + 2 * 4 * 1000) / (2 * 124)
+    assert np.allclose(y[3:], whole)
+    # without the cut the two trailing windows would differ from the whole-window value
+    untrimmed = figures.smoothed_return(counts, means, window=4)
+    assert not np.isclose(untrimmed[-2], whole) and not np.isclose(untrimmed[-1], untrimmed[-2])
+    none = RunData(path=Path("r"), run_id="r", case="glider", mode="gmm", seed=0, total_steps=2,
+                   config={"n_inner": 2}, metrics={"step": steps[:2], "episodes_this_round": np.zeros(2),
+                                                   "mean_return_round": np.full(2, np.nan)})
+    assert figures.run_curve(none)[0].size == 0

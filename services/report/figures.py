@@ -82,12 +82,17 @@ def smoothed_return(episodes: np.ndarray, mean_returns: np.ndarray, window: int)
 
 
 def run_curve(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
-    """(steps, smoothed return) of one run, or None when its metrics.csv lacks the per-update episode columns."""
+    """(steps, smoothed return) of one run, or None when its metrics.csv lacks the per-update episode columns.
+
+    The curve ends at the last update that reported an episode. A run stops inside an outer
+    iteration, and the episodes begun in it end after the run does, so its last updates report
+    none; their windows would hold fewer of the updates between bursts and jump."""
     m = run.metrics
     if not all(k in m and m[k].size for k in ("step", "episodes_this_round", "mean_return_round")):
         return None
     y = smoothed_return(m["episodes_this_round"], m["mean_return_round"], smoothing_rounds(run))
-    keep = np.isfinite(y)
+    reported = np.flatnonzero(np.nan_to_num(np.asarray(m["episodes_this_round"], np.float64)) > 0)
+    keep = np.isfinite(y) & (np.arange(y.size) <= (reported[-1] if reported.size else -1))
     return m["step"][keep], y[keep]
 
 
