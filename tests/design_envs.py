@@ -1,7 +1,8 @@
 """Small design-conditioned Gymnasium envs that the adapter's tests run (importing registers them).
 
-The crashing ones fail past step 32, beyond the adapter's design probe (gym_env.PROBE_STEPS),
-so that the failure happens in a rollout worker, not when the run is checked before it starts.
+The crashing ones fail at step 35 or 36. The adapter's design probe stops at the first step where
+the design shows (step 1 here), so the failure happens in a rollout worker, not when the run is
+checked before it starts.
 
 They know nothing of coaegis, as a user's envs would not. Subprocesses get them with
 PYTHONPATH=tests; in-process tests import this module as `design_envs` (pytest puts tests/ on the path).
@@ -25,11 +26,13 @@ class Spring(gym.Env):
     metadata = {"render_modes": []}
     dt = 0.05
 
-    def __init__(self, ignore_design: bool = False, crash_at: int = 0, crash_once_file: str = ""):
+    def __init__(self, ignore_design: bool = False, crash_at: int = 0, crash_once_file: str = "",
+                 design_from: int = 0):
         self.observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
         self.action_space = spaces.Box(np.array([-2.0], np.float32), np.array([3.0], np.float32))
         self.k, self.ignore_design = 1.0, ignore_design
         self.crash_at, self.crash_once_file = crash_at, crash_once_file
+        self.design_from = design_from  # steps before this one fly k = 1 whatever the design
         self.t = 0
 
     def reset(self, *, seed=None, options=None):
@@ -54,7 +57,7 @@ class Spring(gym.Env):
                 pass
             else:
                 raise RuntimeError("a one-off failure")
-        k = 1.0 if self.ignore_design else self.k
+        k = 1.0 if self.ignore_design or self.t < self.design_from else self.k
         self.v += self.dt * (-k * self.x + u)
         self.x += self.dt * self.v
         return np.array([self.x, self.v, u]), -self.x * self.x, abs(self.x) > 4.0, False, {}
@@ -74,6 +77,9 @@ def _register(env_id: str, **kwargs) -> None:
 _register("Spring-v0", entry_point="design_envs:Spring", max_episode_steps=40)
 _register("SpringNoLimit-v0", entry_point="design_envs:Spring")
 _register("SpringIgnores-v0", entry_point="design_envs:Spring", kwargs={"ignore_design": True}, max_episode_steps=40)
+_register("SpringLate-v0", entry_point="design_envs:Spring", kwargs={"design_from": 60}, max_episode_steps=80)
+_register("SpringLateIgnored-v0", entry_point="design_envs:Spring", kwargs={"design_from": 60},
+          max_episode_steps=50)
 _register("SpringCrashes-v0", entry_point="design_envs:Spring", kwargs={"crash_at": 35}, max_episode_steps=40)
 _register("SpringCrashesOnce-v0", entry_point="design_envs:Spring", max_episode_steps=40,
           kwargs={"crash_once_file": os.environ.get("DESIGN_ENVS_CRASH_FILE", "")})

@@ -50,6 +50,7 @@ def test_a_design_space_keeps_its_order_and_bounds():
 
 @pytest.mark.parametrize("env, space, overrides, rule", [
     ("design_envs:SpringIgnores-v0", SPACE, {}, "ignores the design"),
+    ("design_envs:SpringLateIgnored-v0", SPACE, {}, r"ignores the design.* over 50 steps \(the episode"),
     (ENV, "q=0.5:4", {}, r"must accept the design space's names \['q'\]"),
     ("design_envs:DictObs-v0", SPACE, {}, "observation space is Dict"),
     ("design_envs:SpringNoLimit-v0", SPACE, {}, "give --episode-steps"),
@@ -59,6 +60,13 @@ def test_a_design_space_keeps_its_order_and_bounds():
 def test_what_cannot_work_is_refused_before_a_run(env, space, overrides, rule):
     with pytest.raises(ConfigError, match=rule):
         gym_config(env, space, **overrides)
+
+
+def test_an_env_that_uses_its_design_only_late_in_the_episode_is_accepted():
+    """SpringLate flies k = 1 for its first 60 of 80 steps whatever the design: the probe runs
+    until the two corners differ, not a fixed number of steps (its 50-step twin is refused above)."""
+    case = gym_config("design_envs:SpringLate-v0").case_spec()
+    assert case.episode_steps == 80
 
 
 def test_an_env_without_a_limit_runs_with_episode_steps():

@@ -31,7 +31,7 @@ import numpy as np
 from coaegis.common.cases.slots import SlotBatch
 from coaegis.common.design_space import DesignParameter, DesignSpace
 
-PROBE_STEPS = 32  # steps of the design probe (see probe_design_effect)
+PROBE_MAX_STEPS = 10_000  # the design probe runs one episode, cut to this (see probe_design_effect)
 _SEED_LIMIT = 2**63 - 1
 
 
@@ -235,33 +235,50 @@ def _check_designs(designs: np.ndarray, space: DesignSpace) -> np.ndarray:
     return designs
 
 
-def probe_design_effect(env: str, space: DesignSpace, steps: int = PROBE_STEPS) -> None:
+def probe_design_effect(env: str, space: DesignSpace, steps: int) -> None:
     """Refuse an env that rejects the design's names or ignores the design: reset it at the lower
-    and at the upper corner of the design space with the same seed, apply the same fixed non-zero
-    actions for `steps` steps, and refuse if the two runs give bit-identical observations and
-    rewards throughout."""
-    traces = []
-    actions = np.random.default_rng(12345).uniform(-1.0, 1.0, (steps, 1))  # the same for both corners
-    for corner in (space.lower, space.upper):
-        batch = GymEnvBatch(1, [0], env, space, episode_steps=steps + 1)
-        design = {n: float(v) for n, v in zip(space.names, corner)}
-        try:
+    and at the upper corner of the design space with the same seed, step both with the same fixed
+    non-zero actions, and refuse if the two runs give bit-identical observations and rewards for
+    `steps` steps (or until the episode ends). The two runs go in lockstep and the probe stops at
+    their first difference, so an env that shows its design at once costs one step, and one that
+    shows it late in the episode is still accepted."""
+    actions = np.random.default_rng(12345).uniform(-1.0, 1.0, steps)  # the same for both corners
+    corners = [{n: float(v) for n, v in zip(space.names, corner)} for corner in (space.lower, space.upper)]
+    batches: list[GymEnvBatch] = []
+    current, n_steps = corners[0], 0  # the corner being run, for the error; the steps run
+    try:
+        traces = []
+        for corner, design in zip((space.lower, space.upper), corners):
+            current = design
+            batch = GymEnvBatch(1, [0], env, space, episode_steps=steps)
+            batches.append(batch)
             batch.set_designs([0], corner[None, :])
-            trace = [batch.reset([0])[0].tobytes()]
-            for a in actions:
-                obs, reward, terminated, truncated, final = batch.step(np.full((1, batch.act_dim), a[0]))
-                trace += [final[0].tobytes(), reward.tobytes()]
-                if terminated[0] or truncated[0]:
-                    break
-        except Exception as exc:  # noqa: BLE001 - the env rejects the design, or breaks on it
-            raise GymEnvRefused(f"--env {env!r}: reset(options={{'design': {design}}}) or the steps after it "
-                                f"failed: {type(exc).__name__}: {exc} (rule: the env must accept the design "
-                                f"space's names {list(space.names)})") from None
-        traces.append(trace)
-    if traces[0] == traces[1]:
-        raise GymEnvRefused(f"--env {env!r} ignores the design: from the same seed and the same {steps} actions, "
-                            f"the design space's two corners gave bit-identical observations and rewards (rule: "
-                            f"reset(options={{'design': {{...}}}}) must build the system for that design)")
+            traces.append(batch.reset([0])[0].tobytes())
+        if traces[0] != traces[1]:
+            return
+        for n_steps, a in enumerate(actions, start=1):
+            traces, ended = [], []
+            for batch, design in zip(batches, corners):
+                current = design
+                _, reward, terminated, truncated, final = batch.step(np.full((1, batch.act_dim), a))
+                traces.append((final[0].tobytes(), reward.tobytes(), bool(terminated[0]), bool(truncated[0])))
+                ended.append(bool(terminated[0] or truncated[0]))
+            if traces[0] != traces[1]:
+                return
+            if all(ended):
+                break
+    except Exception as exc:  # noqa: BLE001 - the env rejects the design, or breaks on it
+        raise GymEnvRefused(f"--env {env!r}: reset(options={{'design': {current}}}) or the steps after it "
+                            f"failed: {type(exc).__name__}: {exc} (rule: the env must accept the design "
+                            f"space's names {list(space.names)})") from None
+    finally:
+        for batch in batches:
+            for made in batch.envs:
+                made.close()
+    raise GymEnvRefused(f"--env {env!r} ignores the design: from the same seed and the same actions, the design "
+                        f"space's two corners gave bit-identical observations and rewards over {n_steps} steps "
+                        f"(the episode, up to {steps}) (rule: reset(options={{'design': {{...}}}}) must build "
+                        f"the system for that design)")
 
 
 def _distribution_of(module: str) -> str:
@@ -288,7 +305,7 @@ def describe_env(env: str, design_space: str, episode_steps: int) -> tuple[Desig
     obs_space = _flat_box(made.observation_space, "observation", env)
     act_space = _flat_box(made.action_space, "action", env)
     made.close()
-    probe_design_effect(env, space)
+    probe_design_effect(env, space, min(int(limit), PROBE_MAX_STEPS))
     module = env.rpartition(":")[0] or type(made.unwrapped).__module__
     return space, int(obs_space.shape[0]), int(act_space.shape[0]), int(limit), \
         f"gym env {spec.id} ({_distribution_of(module)})"
