@@ -327,3 +327,28 @@ def test_run_curve_ends_at_the_last_update_that_reported_an_episode():
                    config={"n_inner": 2}, metrics={"step": steps[:2], "episodes_this_round": np.zeros(2),
                                                    "mean_return_round": np.full(2, np.nan)})
     assert figures.run_curve(none)[0].size == 0
+
+
+def test_a_fixed_run_curve_ends_where_every_ending_episode_is_still_reported():
+    """mode=fixed is one allocation epoch, and a worker reports only the episodes that start with
+    the whole limit L left in it. A glider run of 3 rounds x 512 steps x 128 slots, L = 1024: from
+    512 steps per slot on, short episodes begun after the cut-off go unreported and the updates
+    after it hold only long, high-return ones. The curve stops at the cut, (1536 - 1024) x 128."""
+    from coaegis.common.config import build_config
+
+    config = build_config("glider", overrides={"mode": "fixed", "design": "feather", "total_steps": 3 * 512 * 128,
+                                               "n_env": 128, "n_step": 512, "n_inner": 2}).to_dict()
+    steps = np.array([1, 2, 3]) * 512 * 128.0
+    metrics = {"step": steps, "episodes_this_round": np.array([110.0, 70.0, 10.0]),
+               "mean_return_round": np.array([1500.0, 3000.0, 6000.0])}
+    run = RunData(path=Path("r"), run_id="r", case="glider", mode="fixed", seed=0, total_steps=int(steps[-1]),
+                  config=config, metrics=metrics)
+    assert figures.complete_until(run) == (1536 - 1024) * 128
+    x, y = figures.run_curve(run)
+    assert x.tolist() == [steps[0]] and y.tolist() == [1500.0]
+    gmm = RunData(path=Path("r"), run_id="r", case="glider", mode="gmm", seed=0, total_steps=int(steps[-1]),
+                  config={**config, "mode": "gmm"}, metrics=metrics)
+    assert figures.complete_until(gmm) == np.inf and figures.run_curve(gmm)[0].size == 3
+    unreadable = RunData(path=Path("r"), run_id="r", case="glider", mode="fixed", seed=0, total_steps=3,
+                         config={"case": "no-such-case"}, metrics=metrics)
+    assert figures.complete_until(unreadable) == np.inf  # no cut rather than a wrong one

@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from coaegis.common.config import ConfigError, config_from_dict
 from coaegis.services.monitor.core import ellipse
 from coaegis.services.report.data import RunData
 
@@ -86,14 +87,37 @@ def run_curve(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
 
     The curve ends at the last update that reported an episode. A run stops inside an outer
     iteration, and the episodes begun in it end after the run does, so its last updates report
-    none; their windows would hold fewer of the updates between bursts and jump."""
+    none; their windows would hold fewer of the updates between bursts and jump. A fixed-mode
+    run ends sooner still, at complete_until."""
     m = run.metrics
     if not all(k in m and m[k].size for k in ("step", "episodes_this_round", "mean_return_round")):
         return None
-    y = smoothed_return(m["episodes_this_round"], m["mean_return_round"], smoothing_rounds(run))
-    reported = np.flatnonzero(np.nan_to_num(np.asarray(m["episodes_this_round"], np.float64)) > 0)
+    counts = np.nan_to_num(np.asarray(m["episodes_this_round"], np.float64))
+    y = smoothed_return(counts, m["mean_return_round"], smoothing_rounds(run))
+    reported = np.flatnonzero(counts > 0)
     keep = np.isfinite(y) & (np.arange(y.size) <= (reported[-1] if reported.size else -1))
+    keep &= m["step"] <= complete_until(run)
     return m["step"][keep], y[keep]
+
+
+def complete_until(run: RunData) -> float:
+    """The last step at which every episode that ends in an update is reported (inf: all of them).
+
+    A worker reports an episode only if it starts with the whole episode limit L left in its
+    allocation epoch (see the rollout worker). mode=fixed keeps one epoch for the whole run, so
+    an update ending in the run's last L steps per slot misses the short episodes (early crashes)
+    begun after the cut-off and reports only the long, high-return ones that began before it:
+    the curve would rise over its last updates. In gmm and uniform every epoch is cut the same
+    way, and the curve's windows of whole outer iterations hold every epoch's episodes."""
+    if run.mode != "fixed":
+        return math.inf
+    try:
+        config = config_from_dict(run.config)
+        limit = config.case_spec().episode_steps
+    except ConfigError:  # a config this code cannot rebuild: no cut
+        return math.inf
+    per_slot = sum(config.round_steps(v) for v in range(config.num_rounds))
+    return float((per_slot - limit) * config.n_env)
 
 
 def reward_figure(runs: list[RunData]) -> Figure:
