@@ -197,6 +197,13 @@ class RunConfig:
         return d
 
 
+# RunConfig fields that only the outer loop of modes gmm and uniform reads. A fixed-mode run
+# trains bit for bit the same whatever they are (tested), so a fixed run (a sweep's point) made
+# at one preset stands for one made at another that differs only in these.
+OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "eval_max_batches", "eval_z", "eval_margin",
+                     "final_phase", "design_lr", "design_steps_per_update", "outer_weights", "init_std_fraction")
+
+
 def _type_name(tp: Any) -> str:
     return tp if isinstance(tp, str) else getattr(tp, "__name__", str(tp))
 

@@ -114,6 +114,21 @@ def test_run_state_refuses_directories_of_other_settings(tmp_path):
         run_state(gmm1)
 
 
+def test_a_fixed_run_made_at_other_outer_loop_settings_is_the_same_run_and_a_gmm_one_is_not(tmp_path):
+    """A fixed run does not read OUTER_LOOP_FIELDS (the next test shows it bit for bit), so a
+    preset change in them leaves a sweep's finished and half-run points usable; a gmm run reads
+    them, and is refused."""
+    gmm0, fixed0, _, _ = plan(SPEC, tmp_path)
+    make_run_dir(fixed0, checkpoint=True, config=dataclasses.replace(fixed0.config, n_freeze=20, eval_max_batches=4))
+    assert run_state(fixed0).action == "resume"
+    make_run_dir(fixed0, checkpoint=True, config=dataclasses.replace(fixed0.config, n_step=128))
+    with pytest.raises(StudyError, match="n_step=128 there"):
+        run_state(fixed0)
+    make_run_dir(gmm0, checkpoint=True, config=dataclasses.replace(gmm0.config, n_freeze=20))
+    with pytest.raises(StudyError, match=f"n_freeze=20 there, {gmm0.config.n_freeze} here"):
+        run_state(gmm0)
+
+
 def test_run_state_takes_one_design_spelled_two_ways_as_the_same_and_refuses_another(tmp_path):
     fixed0 = plan(SPEC, tmp_path)[1]
     respelled = dataclasses.replace(fixed0.config, design="c=-0.20,k=0.50")  # same point, other text
@@ -304,6 +319,69 @@ def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, m
     assert run_study(args + [str(dirs.get(x, x)) for x in extra]) == 2
     assert re.match(f"error: {message}", capsys.readouterr().err)
     assert not out.exists()
+
+
+def test_a_sweep_trained_at_other_settings_than_a_retraining_is_refused(tmp_path, capsys):
+    """The sweep records its steps and --set, not the preset: a point whose config.toml says
+    another learning-rate schedule (as after a preset change) cannot be the yardstick."""
+    from coaegis.common.config import build_config
+    from coaegis.services.study import retrain
+
+    sweep = fake_sweep_dir(tmp_path / "sweep")
+    record = json.loads((sweep / "sweep.json").read_text())
+    record["points"] = [{"design": {"k": 1.0, "c": 0.0},
+                         "runs": [{"seed": 0, "dir": "runs/p000-s0", "status": "finished"}]}]
+    (sweep / "sweep.json").write_text(json.dumps(record))
+    point = sweep / "runs" / "p000-s0"
+    point.mkdir(parents=True)
+    trained = {"mode": "fixed", "design": "k=1.0,c=0.0", "seed": 0, "total_steps": 4096, "n_env": 8}
+    spec = StudySpec("smd", (0,), ("gmm",), total_steps=4096, sets=("n_env=8",))
+    (point / "config.toml").write_text(to_toml(build_config("smd", overrides=trained)))
+    assert retrain.load_landscape(sweep, spec)["p75"] == -500.0  # trained as a retraining would be
+    (point / "config.toml").write_text(to_toml(build_config("smd", overrides={**trained, "ppo.anneal_lr": True})))
+    out = tmp_path / "study"
+    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out),
+            "--evaluate", "4", "--sweep", str(sweep)]
+    assert run_study(args) == 2
+    err = capsys.readouterr().err
+    assert "--sweep: its point runs/p000-s0 was trained with other settings" in err
+    assert "ppo.anneal_lr=True there, False here" in err and not out.exists()
+
+
+def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path):
+    """OUTER_LOOP_FIELDS may differ between a sweep's points and their retraining: two fixed runs
+    that differ in every one of them end with bit-identical policies and training metrics."""
+    import torch
+
+    from coaegis.common.config import OUTER_LOOP_FIELDS
+
+    other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "eval_max_batches": 3, "eval_z": 1.5,
+             "eval_margin": 0.3, "final_phase": "fix", "design_lr": 0.2, "design_steps_per_update": 2,
+             "outer_weights": "raw", "init_std_fraction": 0.3}
+    assert set(other) == set(OUTER_LOOP_FIELDS)
+    base = ["run", "smd", "--mode", "fixed", "--design", "k=0.6,c=0.1", "--workers", "1", "--no-progress",
+            "--total-steps", "6144", "--set", "n_env=8", "--set", "n_inner=1"]
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    for d, sets in zip(dirs, ([], [x for k, v in other.items() for x in ("--set", f"{k}={v}")])):
+        result = coaegis(*base, "--run-dir", str(d), *sets, timeout=120)
+        assert result.returncode == 0, result.stderr[-3000:]
+    policies = [torch.load(d / "checkpoints" / "learner.pt", weights_only=False) for d in dirs]
+
+    def tensors(state, prefix=""):
+        for k, v in state.items():
+            if isinstance(v, torch.Tensor):
+                yield f"{prefix}{k}", v
+            elif isinstance(v, dict):
+                yield from tensors(v, f"{prefix}{k}.")
+    a, b = dict(tensors(policies[0])), dict(tensors(policies[1]))
+    assert a and a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [(d / "metrics.csv").read_text().splitlines() for d in dirs]
+    header = rows[0][0].split(",")
+    learned = [i for i, name in enumerate(header) if name in ("policy_loss", "value_loss", "approx_kl", "entropy",
+                                                               "mean_return_round", "episodes_this_round")]
+    assert len(learned) == 6 and len(rows[0]) == len(rows[1]) > 2
+    assert [[r.split(",")[i] for i in learned] for r in rows[0][1:]] == \
+        [[r.split(",")[i] for i in learned] for r in rows[1][1:]]
 
 
 def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):

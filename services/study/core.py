@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coaegis.common.config import MODES, ConfigError, RunConfig, build_config, config_from_dict
+from coaegis.common.config import MODES, OUTER_LOOP_FIELDS, ConfigError, RunConfig, build_config, config_from_dict
 
 # What the study reads from summary.json; the learner writes them all at once, atomically, at the end.
 SUMMARY_KEYS = ("case", "mode", "seed", "total_steps", "wall_time_s", "best_design", "best_eval_return",
@@ -159,9 +159,10 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def config_differences(run: PlannedRun) -> list[str]:
-    """Fields in which the run directory's config.toml differs from what the study asks for."""
-    path = run.run_dir / "config.toml"
+def config_differences(run: PlannedRun, path: Path | None = None, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Fields in which a config.toml (the run directory's, or `path`) differs from what the study
+    asks for, leaving out the fields in `ignore`."""
+    path = run.run_dir / "config.toml" if path is None else path
     if not path.exists():
         return []
     try:
@@ -171,7 +172,8 @@ def config_differences(run: PlannedRun) -> list[str]:
                          "remove the directory or choose another --out") from None
     ours = _flat(run.config.to_dict())
     return [f"{k}={theirs.get(k)!r} there, {ours.get(k)!r} here" for k in sorted(set(theirs) | set(ours))
-            if theirs.get(k) != ours.get(k) and not (k == "design" and _same_design(run, theirs[k], ours[k]))]
+            if k not in ignore and theirs.get(k) != ours.get(k)
+            and not (k == "design" and _same_design(run, theirs[k], ours[k]))]
 
 
 def _same_design(run: PlannedRun, theirs, ours) -> bool:
@@ -195,7 +197,8 @@ def run_state(run: PlannedRun) -> RunState:
         return RunState("start", "new")
     if not d.is_dir():
         raise StudyError(f"{d}: exists and is not a directory")
-    diffs = config_differences(run)
+    # a fixed run does not read the outer loop's fields: one made at another preset is the same run
+    diffs = config_differences(run, ignore=OUTER_LOOP_FIELDS if run.mode == "fixed" else ())
     if diffs:
         raise StudyError(f"{d}: made with other settings ({'; '.join(diffs)}); "
                          "choose another --out or remove the directory")

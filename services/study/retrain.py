@@ -15,7 +15,8 @@ import dataclasses
 import json
 from pathlib import Path
 
-from coaegis.services.study.core import StudyError, StudySpec, plan
+from coaegis.common.config import OUTER_LOOP_FIELDS
+from coaegis.services.study.core import StudyError, StudySpec, config_differences, plan
 from coaegis.services.sweep.core import design_text, near_optimal, point_score
 
 
@@ -37,8 +38,30 @@ def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
     seeds = sweep.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(x, int) for x in seeds):
         raise StudyError(f"--sweep: {sweep_dir}/sweep.json has no list of training seeds")
+    _check_trained_alike(sweep_dir, sweep, spec, seeds)
     return {**land, "dir": str(sweep_dir), "total_steps": sweep["total_steps"], "set": list(sweep.get("set", [])),
             "seeds": seeds, "episodes": sweep["episodes"]}
+
+
+def _check_trained_alike(sweep_dir: Path, sweep: dict, spec: StudySpec, seeds: list[int]) -> None:
+    """Refuse a sweep whose finished points were trained with other settings than a retraining
+    on their seed would be. The sweep records its steps and --set, not the case's preset, so once
+    a preset (or a default of this version) changes, retraining "as the sweep did" would compare
+    two trainings, and the verdict would be silently wrong. Fields that a fixed run does not read
+    (OUTER_LOOP_FIELDS) may differ."""
+    for point in sweep.get("points", []):
+        for r in point.get("runs", []):
+            path = Path(sweep_dir) / str(r.get("dir", "")) / "config.toml"
+            if r.get("status") != "finished" or r.get("seed") not in seeds or not path.is_file():
+                continue
+            one = StudySpec(spec.case, (r["seed"],), ("fixed",), design=design_text(point["design"]),
+                            total_steps=sweep["total_steps"], sets=tuple(sweep.get("set", [])))
+            (run,) = plan(one, Path(sweep_dir))
+            diffs = config_differences(run, path, ignore=("design", *OUTER_LOOP_FIELDS))
+            if diffs:
+                raise StudyError(f"--sweep: its point {r['dir']} was trained with other settings than a "
+                                 f"retraining would be ({'; '.join(diffs)}): a retraining takes the sweep's "
+                                 "steps and --set on this version's preset; sweep again to judge against it")
 
 
 def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: dict,
