@@ -68,6 +68,7 @@ def test_the_built_ins_are_registered_in_code_with_their_presets():
     assert glider.preset["total_steps"] == 6_000_000 and glider.preset["learner_threads"] == 2
     assert build_config("glider").learner_threads == 2 and build_config("ppf").total_steps == 600_000
     assert get_case("smd").ppo_preset == {"anneal_lr": False} and build_config("smd").ppo.anneal_lr is False
+    assert get_case("glider").ppo_preset == {"anneal_lr": False} and get_case("ppf").ppo_preset == {}
     assert get_case("glider").named_designs["feather"] and get_case("ppf").analysis and not get_case("smd").analysis
     with pytest.raises(ConfigError, match="unknown case 'nope'"):
         build_config("nope")

@@ -60,15 +60,26 @@ def test_case_params_of_the_other_cases_are_checked_against_their_own_fields():
         get_case("smd", 0, {"n_updrafts": 4})
 
 
-def test_the_spring_mass_damper_preset_trains_at_a_constant_learning_rate_unless_told():
-    assert build_config("smd").ppo.anneal_lr is False
-    assert build_config("ppf").ppo.anneal_lr is True and build_config("glider").ppo.anneal_lr is True
+def test_the_smd_and_glider_presets_train_at_a_constant_learning_rate_unless_told():
+    assert build_config("smd").ppo.anneal_lr is False and build_config("glider").ppo.anneal_lr is False
+    assert build_config("ppf").ppo.anneal_lr is True
     told = build_config("smd", overrides={"ppo.anneal_lr": True})
     assert told.ppo.anneal_lr is True
     import tomllib
 
     # a run directory's config.toml keeps what the run used, whatever the preset says later
     assert config_from_dict(tomllib.loads(to_toml(told))).ppo.anneal_lr is True
+
+
+def test_the_glider_preset_prunes_late_with_adaptive_evaluations_and_the_paper_table_is_kept():
+    config = build_config("glider")
+    assert (config.n_freeze, config.n_prune, config.eval_max_batches) == (20, 5, 4)
+    assert config.freeze_steps == 1_310_720  # the first prune after the policy has left its floor
+    paper = build_config("glider", overrides={"n_freeze": 10, "n_prune": 10, "eval_max_batches": 1,
+                                              "ppo.anneal_lr": True})
+    assert (paper.n_freeze, paper.n_prune, paper.eval_max_batches, paper.ppo.anneal_lr) == (10, 10, 1, True)
+    ppf = build_config("ppf")  # the other cases keep the paper's schedule
+    assert (ppf.n_freeze, ppf.n_prune, ppf.eval_max_batches) == (10, 10, 1)
 
 
 def test_the_glider_preset_gives_the_ppo_update_two_threads_and_a_bad_count_is_named():

@@ -151,7 +151,7 @@ def _smd(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         # A constant learning rate: annealed to zero, the design co-design finally keeps gets a
         # third of a fixed run's learning-rate-weighted updates, and over five seeds the constant
         # rate is what made gmm beat uniform sampling with near-optimal designs; on the
-        # pitch-plunge-flap it did not help (docs/results.md), so ppf and the glider anneal.
+        # pitch-plunge-flap it did not help (docs/results.md), so ppf anneals.
         ppo_preset=dict(anneal_lr=False),
     )
 
@@ -184,8 +184,15 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), named_designs=glider.NAMED_DESIGNS,
         params=params,
         # Not the paper's: the 65 536-step PPO update takes 1.8 s on one thread and 1.2 s on
-        # two while the two workers wait (docs/results.md).
-        preset={**_PAPER_TABLE["glider"], "learner_threads": 2},
+        # two while the two workers wait (docs/results.md). And the outer loop's schedule: the
+        # paper's first prune (1.31 M steps) comes before the policy flies any design (the fixed
+        # runs' return leaves its floor at 1.6-1.8 M), so it judges noise. A warm start of
+        # 1.31 M steps and a prune every 5 outer iterations put the prunes at 1.97-3.93 M,
+        # adaptive evaluations separate the pruned from the kept, and a constant learning rate
+        # gives the survivor's last 2.07 M steps full-size updates. Together, over three seeds,
+        # they made co-design beat Feather and random sampling (docs/cases.md, docs/results.md).
+        preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4},
+        ppo_preset=dict(anneal_lr=False),
         analysis="coaegis.services.analysis_cli:analyse_glider_command",
         report_figures="coaegis.services.report.cli:glider_figures",
     )
