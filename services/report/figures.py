@@ -116,8 +116,7 @@ def complete_until(run: RunData) -> float:
         limit = config.case_spec().episode_steps
     except ConfigError:  # a config this code cannot rebuild: no cut
         return math.inf
-    per_slot = sum(config.round_steps(v) for v in range(config.num_rounds))
-    return float((per_slot - limit) * config.n_env)
+    return float(config.total_steps - limit * config.n_env)  # total_steps is a multiple of n_env
 
 
 def reward_figure(runs: list[RunData]) -> Figure:
