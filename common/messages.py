@@ -21,7 +21,7 @@ import numpy as np
 from coaegis.common.rollout import ROLLOUT_ARRAYS
 from coaegis.common.timeline import WORKER_PHASES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: `round` names its missing slots; a worker of version 1 cannot read it
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
 """Hard cap on any message. The largest legitimate ones, glider fragments of 128 slots x 512 steps,
 are about 10 MiB; Zenoh itself silently drops messages somewhere above 50 MiB."""
@@ -194,6 +194,9 @@ def _decode_round(m: dict) -> dict:
     waiting_for = _list(m, "waiting_for", max_len=len(assignment))
     if not all(isinstance(w, str) and w in assignment for w in waiting_for) or len(set(waiting_for)) != len(waiting_for):
         raise MessageError("out_of_range", "waiting_for: each entry must be a distinct worker of the assignment")
+    missing = _slot_ids(m, "missing")
+    if not np.isin(missing, assigned).all():
+        raise MessageError("out_of_range", "missing: each slot must be one of the assignment")
     return {
         "version": _int(m, "version"),
         "incarnation": _str(m, "incarnation", max_len=64),
@@ -201,6 +204,7 @@ def _decode_round(m: dict) -> dict:
         "n_steps": _int(m, "n_steps", 1, 1_000_000),
         "assignment": assignment,
         "waiting_for": waiting_for,
+        "missing": missing,
         "allocation": allocation,
     }
 

@@ -161,7 +161,8 @@ def main() -> None:
         kind = min(owed, key=lambda k: len(done[k])) if owed else None
         kind = kind or rng.choice(sorted(topics) + ["rpc"] + ["fragment"] * 4)
         if kind == "rpc":
-            payload = rng.choice([rng.randbytes(64), msgpack.packb({"schema": "allocation_request", "v": 1})])
+            stray = msgpack.packb({"schema": "allocation_request", "v": messages.SCHEMA_VERSION})
+            payload = rng.choice([rng.randbytes(64), stray])
             for _ in session.get(rng.choice([keys.rpc_allocation, keys.rpc_finish]), payload=payload, timeout=0.5):
                 pass
             sent["rpc/garbage_query"] += 1

@@ -273,7 +273,7 @@ def test_request_reply_round_trip(pair):
 
 @pytest.mark.parametrize("reply, reason", [
     (b"\xc1garbage", "not_msgpack"),
-    (msgpack.packb({"schema": "final_report", "v": 1}), "wrong_schema"),
+    (msgpack.packb({"schema": "final_report", "v": messages.SCHEMA_VERSION}), "wrong_schema"),
     (None, "non_finite"),  # a valid allocation with a NaN design, tampered after encoding
 ], ids=["garbage", "wrong-schema", "nan-design"])
 def test_malformed_reply_is_rejected(pair, reply, reason):

@@ -238,15 +238,34 @@ def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
     revised = learner.reassign(["a"])  # b is gone before sending anything
     assert revised["revision"] == 1 and revised["assignment"]["a"].tolist() == [0, 1, 2, 3]
     assert revised["waiting_for"] == ["a"]  # b's slots are a's now, and not in yet
+    assert revised["missing"].tolist() == [2, 3]
     pieces = workers["a"].handle_round(revised)
-    assert [p[0]["slots"].tolist() for p in pieces] == [[0, 1], [2, 3]]  # the old piece again, and the new one
-    learner.add_fragment(pieces[1][0])
-    assert learner.round_complete
+    assert [p[0]["slots"].tolist() for p in pieces] == [[2, 3]]  # only the new piece: the learner has a's first
+    learner.add_fragment(pieces[0][0])
+    assert learner.round_complete and learner.missing_slots().size == 0
     with pytest.raises(FragmentRejected, match="duplicate"):
-        learner.add_fragment(pieces[1][0])
+        learner.add_fragment(pieces[0][0])
     before = learner.step
     learner.update()
     assert learner.step - before == config.n_env * plan["n_steps"]
+
+
+def test_a_revised_round_brings_back_a_piece_the_learner_lost():
+    """A worker's first piece is lost and its peer is lost too: the revised round names both the
+    lost piece's slots and the peer's missing, and the worker sends its cached piece with the new."""
+    config, case = small_config(), get_case("smd")
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    a = WorkerCore("a", config, case)
+    a.handle_weights(learner.weights_message())
+    plan = learner.plan_round(["a", "b"], optimiser.new_allocation(0))
+    [(first, _)] = a.handle_round(plan)  # never reaches the learner
+    revised = learner.reassign(["a"])
+    assert revised["missing"].tolist() == [0, 1, 2, 3]
+    pieces = [p for p, _ in a.handle_round(revised)]
+    assert [p["slots"].tolist() for p in pieces] == [[0, 1], [2, 3]] and pieces[0] is first
+    for piece in pieces:
+        learner.add_fragment(piece)
+    assert learner.round_complete
 
 
 def test_epoch_end_version_matches_the_optimisers_schedule():

@@ -59,7 +59,7 @@ def test_fragments_are_accepted_and_episodes_carry_the_synthetic_return(setting)
     np.testing.assert_allclose(episodes["episode_returns"], expected, rtol=1e-12)
 
 
-def test_a_repeated_round_resends_and_a_revised_one_adds_only_the_new_slots(setting):
+def test_a_repeated_round_resends_and_a_revised_one_sends_only_the_new_slots(setting):
     config, case = setting
     learner = LearnerCore(config, case)
     a, b = (SyntheticWorker(f"synth-{i:04d}", config, case, seed=i) for i in range(2))
@@ -70,10 +70,10 @@ def test_a_repeated_round_resends_and_a_revised_one_adds_only_the_new_slots(sett
     with pytest.raises(FragmentRejected, match="duplicate"):
         learner.add_fragment(wire("fragment", first[0]))
     revised = wire("round", learner.reassign([a.worker_id]))  # b was lost before answering
-    pieces = a.handle_round(revised)
-    assert len(pieces) == 2 and pieces[0] is first[0]
-    assert sorted(pieces[1]["slots"].tolist()) == sorted(set(range(8)) - set(first[0]["slots"].tolist()))
-    learner.add_fragment(wire("fragment", pieces[1]))
+    pieces = a.handle_round(revised)  # not the first piece again: the round names only b's slots missing
+    assert len(pieces) == 1
+    assert sorted(pieces[0]["slots"].tolist()) == sorted(set(range(8)) - set(first[0]["slots"].tolist()))
+    learner.add_fragment(wire("fragment", pieces[0]))
     assert learner.round_complete
 
 

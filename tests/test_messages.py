@@ -518,6 +518,10 @@ DETAILED = [
     C("round", put("waiting_for", "w1"), "bad_type", "waiting_for: expected a list", id="round-waiting-for-str"),
     C("round", put("waiting_for", [1]), "out_of_range", "waiting_for: each entry must be",
       id="round-waiting-for-an-int"),
+    C("round", arr("missing", lambda a: a + 100), "out_of_range", "missing: each slot must be one of the assignment",
+      id="round-missing-a-slot-of-no-worker"),
+    C("round", arr("missing", lambda a: np.concatenate([a, a[:1]])), "out_of_range", "missing: ids must be distinct",
+      id="round-missing-one-slot-twice"),
     C("fragment", _episode_of_a_foreign_slot, "out_of_range", "an episode of a slot not in this fragment",
       id="fragment-episode-of-a-foreign-slot"),
     C("weights", _many_tensors, "bad_shape", "expected 1..256 named tensors", id="weights-257-tensors"),
@@ -616,9 +620,12 @@ def test_a_valid_message_of_another_kind_is_wrong_schema(samples):
     assert exc.value.reason == "wrong_schema"
 
 
+V = messages.SCHEMA_VERSION
+
+
 @pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("version", [0, 2, -1, "1", None, True, 1.0, [1]],
-                         ids=["0", "2", "-1", "str", "nil", "bool", "float", "list"])
+@pytest.mark.parametrize("version", [V - 1, V + 1, -1, str(V), None, True, float(V), [V]],
+                         ids=["older", "newer", "-1", "str", "nil", "bool", "float", "list"])
 def test_wrong_version(samples, kind, version):
     m = unpacked(samples, kind)
     m["v"] = version
@@ -686,7 +693,7 @@ ENCODE_INVALID = [
     C("final_report", lambda f: _with(f, best_eval_return=NAN), "non_finite", id="final_report-nan"),
     C("control", lambda f: _with(f, command="reboot"), "out_of_range", id="control-unknown-command"),
     C("episode", lambda f: _with(f, schema="fragment"), "wrong_schema", id="episode-fields-override-schema"),
-    C("episode", lambda f: _with(f, v=2), "wrong_version", id="episode-fields-override-version"),
+    C("episode", lambda f: _with(f, v=messages.SCHEMA_VERSION + 1), "wrong_version", id="episode-fields-override-version"),
 ]
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from coaegis.common.cases import get_case
 from coaegis.services.learner.core import LearnerCore
 from coaegis.services.rollout_worker.service import WorkerService
@@ -68,8 +70,10 @@ def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # 
     # once the learner has w1's slots its repeat waits for w2 only, and w1 sends nothing ...
     core.add_fragment(fragments[0])
     assert core.round_message()["waiting_for"] == ["w2"]
-    # ... shown by a repeat put after it that does ask w1 (handled in order): one fragment, not two
-    deliver(core.round_message(), {**core.round_message(), "waiting_for": ["w1", "w2"]})
+    # ... shown by a repeat put after it that does ask w1 for its slots (handled in order): one fragment, not two
+    assert not set(core.round_message()["missing"].tolist()) & set(fragments[0]["slots"].tolist())
+    deliver(core.round_message(), {**core.round_message(), "waiting_for": ["w1", "w2"],
+                                   "missing": np.arange(config.n_env, dtype=np.int32)})
     collect(3)
     settle()
     assert len(fragments) == 3

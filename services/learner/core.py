@@ -92,6 +92,7 @@ class LearnerCore:
             "n_steps": self.config.round_steps(self.version),
             "assignment": dict(self.assignment),
             "waiting_for": sorted(self.assignment),
+            "missing": np.arange(self.config.n_env, dtype=np.int32),
             "allocation": {"epoch": allocation["epoch"], "valid_from_version": allocation["valid_from_version"],
                            "n_env": allocation["n_env"], "designs": allocation["designs"],
                            "components": allocation["components"]},
@@ -118,16 +119,16 @@ class LearnerCore:
         self.assignment = revised
         for w, slots in revised.items():
             self.ever_assigned.setdefault(w, set()).update(slots.tolist())
-        plan["waiting_for"] = self.missing_workers()
+        plan["waiting_for"], plan["missing"] = self.missing_workers(), self.missing_slots()
         return plan
 
     def round_message(self) -> dict:
         """The round in progress as it is put again while it waits: `waiting_for` names only the
-        workers with a slot not yet in the batch, so those whose fragments are in do not send
-        them again (the learner would reject every copy as a duplicate)."""
+        workers with a slot not yet in the batch and `missing` those slots, so no fragment that is
+        in is sent again (the learner would reject every copy as a duplicate)."""
         if self.plan is None:
             raise RuntimeError("no round in progress")
-        self.plan["waiting_for"] = self.missing_workers()
+        self.plan["waiting_for"], self.plan["missing"] = self.missing_workers(), self.missing_slots()
         return self.plan
 
     def add_fragment(self, frag: dict) -> None:
@@ -160,6 +161,11 @@ class LearnerCore:
     @property
     def round_complete(self) -> bool:
         return self.plan is not None and bool(self.done.all())
+
+    def missing_slots(self) -> np.ndarray:
+        """The slots whose piece is not in the batch yet: a worker re-sends only the pieces that
+        hold one, so a revised round does not bring back the pieces it already had."""
+        return np.flatnonzero(~self.done).astype(np.int32) if self.plan is not None else np.zeros(0, np.int32)
 
     def missing_workers(self) -> list[str]:
         if self.plan is None:

@@ -50,7 +50,7 @@ class SyntheticWorker:
 
     def handle_round(self, msg: dict) -> list[dict]:
         """Fragments for this round: new pieces for slots not answered yet, plus (for a repeated
-        round) the ones already sent, as a real worker re-sends its cached fragments."""
+        round) the ones already sent that hold a missing slot, as a real worker re-sends them."""
         if msg["incarnation"] != self.incarnation:
             self.incarnation, self.epoch, self.version = msg["incarnation"], -1, -1
             self.slot_clock, self.slot_return, self.done, self.answers = {}, {}, set(), []
@@ -65,7 +65,8 @@ class SyntheticWorker:
         if target:
             self.answers.append(self._fragment(np.array(target, np.int32), alloc, msg["n_steps"]))
             self.done.update(target)
-        return list(self.answers)
+        missing = {int(s) for s in msg["missing"]}
+        return [a for a in self.answers if not missing.isdisjoint(a["slots"].tolist())]
 
     def _fragment(self, slots: np.ndarray, alloc: dict, T: int) -> dict:
         n, obs_dim, act_dim, L = len(slots), self.case.obs_dim, self.case.act_dim, self.episode_steps

@@ -147,8 +147,8 @@ class WorkerCore:
         """Step the slots this round assigns to us that we have not stepped for its version yet.
 
         Returns a list of (fragment, episodes) — one per piece of work, a repeated round gives
-        the cached pieces again — or None while the round's weights have not arrived (the caller
-        keeps the round and retries)."""
+        again the cached pieces that hold a slot it names missing — or None while the round's
+        weights have not arrived (the caller keeps the round and retries)."""
         if msg["incarnation"] != self.incarnation or msg["version"] != self.policy_version:
             return None
         version, alloc = msg["version"], msg["allocation"]
@@ -168,7 +168,9 @@ class WorkerCore:
             output[0]["timeline"] = self.clock.take(rest="wait")
             self.outputs[(version, tuple(todo))] = output
             done.update(todo)
-        return [o for k, o in sorted(self.outputs.items()) if k[0] == version and set(k[1]) <= target]
+        missing = {int(x) for x in msg["missing"]}
+        return [o for k, o in sorted(self.outputs.items())
+                if k[0] == version and set(k[1]) <= target and not missing.isdisjoint(k[1])]
 
     def _regroup(self, todo: np.ndarray, alloc: dict, version: int, steps_left: int, first_piece: bool) -> None:
         """Make every slot in `todo` an active row of some group; deactivate rows no longer ours."""
