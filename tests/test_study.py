@@ -384,6 +384,26 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
         [[r.split(",")[i] for i in learned] for r in rows[1][1:]]
 
 
+def test_co_designs_final_designs_are_retrained_before_uniforms(tmp_path):
+    """The retrainings run one after another and a study may be stopped among them: gmm's, whose
+    verdict the study is for, come first, each on every seed of the sweep."""
+    from coaegis.services.study import retrain
+
+    spec = StudySpec(case="smd", seeds=(0, 1), modes=("gmm", "fixed", "uniform"), design="k=0.2,c=0.0",
+                     total_steps=4096, sets=("n_env=8",))
+    records = [{"dir": f"smd-{mode}-s{seed}", "mode": mode, "seed": seed, "status": status,
+                "best_design": {"k": 0.5 - seed, "c": 0.1}}
+               for seed in (0, 1) for mode, status in (("gmm", "finished"), ("fixed", "finished"),
+                                                       ("uniform", "failed" if seed else "finished"))]
+    landscape = {"seeds": [0, 3], "total_steps": 2048, "set": ["n_env=8"]}
+    planned = retrain.plan_retrains(spec, records, tmp_path, landscape)
+    assert [run.run_dir.name for _, run, _ in planned] == [
+        "smd-gmm-s0-on-s0", "smd-gmm-s0-on-s3", "smd-gmm-s1-on-s0", "smd-gmm-s1-on-s3",
+        "smd-uniform-s0-on-s0", "smd-uniform-s0-on-s3"]
+    assert {one.seeds for _, _, one in planned} == {(0,), (3,)} and all(one.modes == ("fixed",)
+                                                                         for _, _, one in planned)
+
+
 def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     from coaegis.services.report.evaluate import reevaluate
     from coaegis.services.sweep.core import near_optimal

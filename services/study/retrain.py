@@ -68,9 +68,11 @@ def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: di
                   modes=("gmm", "uniform")) -> list[tuple]:
     """(record, its retraining run, the one-run spec of its command line) for every finished run
     of `modes` and every seed of the sweep: mode fixed at the run's best design (repr-exact),
-    trained as the sweep trained its points (its seeds, steps and --set)."""
+    trained as the sweep trained its points (its seeds, steps and --set). In the order of
+    `modes`, then of the records: co-design's verdict is the one a study is for, so a study
+    stopped part way through its retrainings has it first."""
     planned = []
-    for rec in records:
+    for rec in sorted(records, key=lambda r: modes.index(r["mode"]) if r["mode"] in modes else len(modes)):
         if rec["status"] != "finished" or rec["mode"] not in modes:
             continue
         for seed in landscape["seeds"]:
