@@ -268,6 +268,33 @@ def test_a_revised_round_brings_back_a_piece_the_learner_lost():
     assert learner.round_complete
 
 
+def test_a_slot_in_the_batch_is_not_stepped_again_when_its_dead_workers_slots_move():
+    """b answers, takes c's slot in a revision and dies before its second piece is in: all of b's
+    slots go to a, one of them already in the batch. a steps only the missing one; a piece with
+    the other in it would be rejected as a duplicate and the round would never complete."""
+    config, case = small_config(), get_case("smd")
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    workers = {w: WorkerCore(w, config, case) for w in ("a", "b", "c")}
+    weights = learner.weights_message()
+    for core in workers.values():
+        core.handle_weights(weights)
+    plan = learner.plan_round(["a", "b", "c"], optimiser.new_allocation(0))
+    assert {w: s.tolist() for w, s in plan["assignment"].items()} == {"a": [0, 1], "b": [2], "c": [3]}
+    for w in ("a", "b"):
+        [(piece, _)] = workers[w].handle_round(plan)
+        learner.add_fragment(piece)
+    revised = learner.reassign(["a", "b"])  # c is lost
+    assert revised["assignment"]["b"].tolist() == [2, 3] and revised["missing"].tolist() == [3]
+    [(lost, _)] = workers["b"].handle_round(revised)  # its piece [3] never arrives: b is lost too
+    assert lost["slots"].tolist() == [3]
+    revised = learner.reassign(["a"])
+    assert revised["assignment"]["a"].tolist() == [0, 1, 2, 3] and revised["missing"].tolist() == [3]
+    [(piece, _)] = workers["a"].handle_round(revised)
+    assert piece["slots"].tolist() == [3]
+    learner.add_fragment(piece)
+    assert learner.round_complete
+
+
 def test_epoch_end_version_matches_the_optimisers_schedule():
     for mode, extra in (("gmm", {}), ("uniform", {}), ("fixed", {"design": "k=0.5,c=0.0"})):
         config = build_config("smd", overrides={"mode": mode, "n_env": 4, "n_step": 16, "n_inner": 3,

@@ -61,11 +61,12 @@ class SyntheticWorker:
             self.version, self.done, self.answers = version, set(), []
         if alloc["epoch"] != self.epoch:  # every slot restarts at an epoch start
             self.epoch, self.slot_clock, self.slot_return = alloc["epoch"], {}, {}
-        target = sorted(int(s) for s in msg["assignment"].get(self.worker_id, ()) if int(s) not in self.done)
+        missing = {int(s) for s in msg["missing"]}
+        target = sorted(int(s) for s in msg["assignment"].get(self.worker_id, ()) if int(s) not in self.done
+                        and int(s) in missing)
         if target:
             self.answers.append(self._fragment(np.array(target, np.int32), alloc, msg["n_steps"]))
             self.done.update(target)
-        missing = {int(s) for s in msg["missing"]}
         return [a for a in self.answers if not missing.isdisjoint(a["slots"].tolist())]
 
     def _fragment(self, slots: np.ndarray, alloc: dict, T: int) -> dict:

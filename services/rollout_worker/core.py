@@ -144,7 +144,9 @@ class WorkerCore:
         self.policy_version = msg["version"]
 
     def handle_round(self, msg: dict) -> list[tuple[dict, list[dict]]] | None:
-        """Step the slots this round assigns to us that we have not stepped for its version yet.
+        """Step the slots this round assigns to us and names missing that we have not stepped for
+        its version yet. (A slot of a lost worker may come to us already in the batch; stepping
+        it again would make our piece a duplicate the learner rejects, and the round would stall.)
 
         Returns a list of (fragment, episodes) — one per piece of work, a repeated round gives
         again the cached pieces that hold a slot it names missing — or None while the round's
@@ -153,13 +155,14 @@ class WorkerCore:
             return None
         version, alloc = msg["version"], msg["allocation"]
         target = {int(x) for x in msg["assignment"].get(self.worker_id, ())}
+        missing = {int(x) for x in msg["missing"]}
         done = self.done.setdefault(version, set())
         for old in [v for v in self.done if v < version]:
             del self.done[old]
             self.outputs = {k: o for k, o in self.outputs.items() if k[0] >= version}
         if alloc["epoch"] != self.epoch or (version == alloc["valid_from_version"] and not done):
             self.groups, self.epoch = [], alloc["epoch"]  # every slot restarts at an epoch start
-        todo = sorted(target - done)
+        todo = sorted((target - done) & missing)
         if todo:
             steps_left = self.config.epoch_steps_left(alloc["valid_from_version"], version)
             with self.clock.timing("design"):
@@ -168,7 +171,6 @@ class WorkerCore:
             output[0]["timeline"] = self.clock.take(rest="wait")
             self.outputs[(version, tuple(todo))] = output
             done.update(todo)
-        missing = {int(x) for x in msg["missing"]}
         return [o for k, o in sorted(self.outputs.items())
                 if k[0] == version and set(k[1]) <= target and not missing.isdisjoint(k[1])]
 
