@@ -189,8 +189,9 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         # runs' return leaves its floor at 1.6-1.8 M), so it judges noise. A warm start of
         # 1.31 M steps and a prune every 5 outer iterations put the prunes at 1.97-3.93 M,
         # adaptive evaluations separate the pruned from the kept, and a constant learning rate
-        # gives the survivor's last 2.07 M steps full-size updates. Together, over three seeds,
-        # they made co-design beat Feather and random sampling (docs/cases.md, docs/results.md).
+        # gives the survivor's last 2.07 M steps full-size updates. Together, on seeds 0-2,
+        # they made co-design beat Feather and random sampling; on seeds 3 and 4 the first prune
+        # still came before the policy flew, and co-design lost (docs/cases.md, docs/results.md).
         preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4},
         ppo_preset=dict(anneal_lr=False),
         analysis="coaegis.services.analysis_cli:analyse_glider_command",
