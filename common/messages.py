@@ -374,6 +374,7 @@ def _decode_distribution(m: dict) -> dict:
         "components": comps,
         "ranking": _list(m, "ranking"),
         "prune_events": _list(m, "prune_events"),
+        "postponed_prunes": _list(m, "postponed_prunes"),
         "recent_designs": _list(m, "recent_designs"),
         "n_updates": _int(m, "n_updates"),
     }

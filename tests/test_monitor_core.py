@@ -35,7 +35,7 @@ def distribution(step=0, epoch=0, phase="freeze", components=None, designs=(), p
     """A distribution message as the monitor receives it: encoded and decoded like on the bus."""
     fields = {"step": step, "version": step // 2048 if version is None else version, "epoch": epoch, "phase": phase,
               "mode": "gmm", "space": space, "components": components or [], "ranking": [],
-              "prune_events": list(prune_events), "recent_designs": list(designs), "n_updates": epoch}
+              "prune_events": list(prune_events), "postponed_prunes": [], "recent_designs": list(designs), "n_updates": epoch}
     return messages.decode("distribution", messages.encode("distribution", fields))
 
 

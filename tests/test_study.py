@@ -53,10 +53,14 @@ def test_plan_is_seed_major_and_resolves_each_config(tmp_path):
         assert r.config.design == (DESIGN if r.mode == "fixed" else "")
     assert parse_modes(" gmm, uniform,gmm ") == ("gmm", "uniform")
     assert seed_range(3) == (0, 1, 2)
+    assert seed_range(2, first=5) == (5, 6)  # --first-seed: new seeds beside an earlier study's
+    assert [r.name for r in plan(StudySpec("smd", seed_range(2, first=5), ("gmm",)), tmp_path)] == [
+        "smd-gmm-s5", "smd-gmm-s6"]
 
 
 @pytest.mark.parametrize("make, field", [
     (lambda: seed_range(0), "--seeds"),
+    (lambda: seed_range(2, first=-1), "--first-seed"),
     (lambda: parse_modes("gmm,random"), "--modes"),
     (lambda: parse_modes(" , "), "--modes"),
     (lambda: plan(StudySpec("nope", (0,), ("gmm",)), Path("x")), "CASE"),
@@ -72,7 +76,8 @@ def test_bad_input_names_the_field(make, field):
 
 
 @pytest.mark.parametrize("args, field", [
-    (["nope"], "CASE"), (["smd", "--seeds", "0"], "--seeds"), (["smd", "--modes", "gmm,x"], "--modes"),
+    (["nope"], "CASE"), (["smd", "--seeds", "0"], "--seeds"), (["smd", "--first-seed", "-2"], "--first-seed"),
+    (["smd", "--modes", "gmm,x"], "--modes"),
     (["smd", "--modes", "fixed"], "--design"), (["smd", "--parallel", "0"], "--parallel"),
     (["smd", "--workers", "0"], "--workers"), (["smd", "--evaluate", "1"], "--evaluate"),
 ])
@@ -355,7 +360,8 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
 
     from coaegis.common.config import OUTER_LOOP_FIELDS
 
-    other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "eval_max_batches": 3, "eval_z": 1.5,
+    other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "prune_min_survival": 0.8,
+             "eval_max_batches": 3, "eval_z": 1.5,
              "eval_margin": 0.3, "final_phase": "fix", "design_lr": 0.2, "design_steps_per_update": 2,
              "outer_weights": "raw", "init_std_fraction": 0.3}
     assert set(other) == set(OUTER_LOOP_FIELDS)

@@ -6,7 +6,9 @@ schedule: every N_inner policy versions an outer iteration ends; past the warm s
 updates the mixture on the episodes completed since the last update; every N_prune outer
 iterations (past the warm start, while more than one component lives) it evaluates every
 live component with N_eval fresh designs under the deterministic policy and prunes the
-worst fraction. Then it samples new designs for every slot.
+worst fraction, unless (prune_min_survival) the policy does not yet keep any component's
+designs alive, when the prune is recorded as postponed. Then it samples new designs for
+every slot.
 
 Pure: the service shell feeds it episodes and evaluation results and asks the questions
 below in order; it never waits or talks to the network itself.
@@ -51,12 +53,14 @@ class OptimiserCore:
         self.incarnation = ""  # the learner we answer
         self.ranking: list[dict] = []
         self.prune_events: list[dict] = []
+        self.postponed_prunes: list[dict] = []  # evaluations that found no component's designs surviving
+        self.prune_postponed = False  # the last prune evaluation postponed its prune
         self.recent = deque(maxlen=512)
         self.last_update: dict = {}
         self.eval_count = 0
         self.eval_steps = 0  # environment steps flown in evaluations (not training steps)
         self.evaluation: dict | None = None  # the request in flight and the results so far
-        self.eval_batches: list = []  # earlier batches of an adaptive prune evaluation: (groups, returns)
+        self.eval_batches: list = []  # earlier batches of an adaptive prune evaluation: (groups, {returns, lengths})
         self.final_report: dict | None = None
         self.evaluating = False
         self.finished = False
@@ -195,7 +199,8 @@ class OptimiserCore:
                    "n_items": len(designs),
                    "designs": designs, "seeds": seeds, "assignment": assign_slots(workers, len(designs))}
         self.evaluation = {"request": request, "groups": groups, "final": final,
-                           "returns": np.full(len(designs), np.nan), "done": np.zeros(len(designs), bool)}
+                           "returns": np.full(len(designs), np.nan), "lengths": np.zeros(len(designs), np.int64),
+                           "done": np.zeros(len(designs), bool)}
         self.evaluating = True
         return request
 
@@ -206,6 +211,8 @@ class OptimiserCore:
         flown = len(self.eval_batches) + 1
         if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.config.eval_max_batches:
             return False
+        if not self.policy_keeps_designs_alive():
+            return False  # the prune will be postponed: more episodes would not change that
         returns = self._group_arrays("samples")
         n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
         return bool(unresolved_pairs(returns, n_drop, self.config.eval_z, self._eval_margin(returns)))
@@ -219,7 +226,7 @@ class OptimiserCore:
         """The next batch of a prune evaluation: N_eval new designs per live component on N_eval new
         episode seeds (shared by the components, as in the first batch)."""
         ev = self.evaluation
-        self.eval_batches.append((ev["groups"], ev["returns"]))
+        self.eval_batches.append((ev["groups"], {"returns": ev["returns"], "lengths": ev["lengths"]}))
         groups = [("samples", c, self.mixture.sample(np.full(self.config.n_eval, c), self.torch_gen)[1])
                   for c in self.mixture.live_ids]
         return self._request(groups, workers, final=False)
@@ -234,6 +241,7 @@ class OptimiserCore:
         new = ~ev["done"][result["items"]]  # a result sent twice counts its steps once
         self.eval_steps += int(np.asarray(result["lengths"])[new].sum())
         ev["returns"][result["items"]] = result["returns"]
+        ev["lengths"][result["items"]] = result["lengths"]
         ev["done"][result["items"]] = True
         return True
 
@@ -252,11 +260,12 @@ class OptimiserCore:
             start += len(designs)
         return out
 
-    def _group_arrays(self, what: str) -> dict[int, np.ndarray]:
-        """Each component's evaluation returns of one kind of group over every batch of this
-        evaluation, batch after batch, each in episode-seed order."""
+    def _group_arrays(self, what: str, field: str = "returns") -> dict[int, np.ndarray]:
+        """Each component's evaluation returns (or episode lengths) of one kind of group over every
+        batch of this evaluation, batch after batch, each in episode-seed order."""
         out: dict[int, list] = {}
-        for groups, returns in [*self.eval_batches, (self.evaluation["groups"], self.evaluation["returns"])]:
+        ev = self.evaluation
+        for groups, returns in [*((g, b[field]) for g, b in self.eval_batches), (ev["groups"], ev[field])]:
             start = 0
             for kind, c, designs in groups:
                 if kind == what:
@@ -264,11 +273,33 @@ class OptimiserCore:
                 start += len(designs)
         return {c: np.concatenate(parts) for c, parts in out.items()}
 
+    def survival(self) -> dict[int, float]:
+        """Each live component's fraction of evaluation episodes that ran to the episode limit."""
+        lengths = self._group_arrays("samples", "lengths")
+        return {c: float((n >= self.case.episode_steps).mean()) for c, n in lengths.items()}
+
+    def policy_keeps_designs_alive(self) -> bool:
+        """prune_min_survival: some component's designs survive often enough for a prune. Below
+        it the policy still fails on every component, and the ranking says more about how a
+        design fails than about how well it can be flown."""
+        return max(self.survival().values()) >= self.config.prune_min_survival
+
     def finish_prune_evaluation(self) -> list[int]:
-        """Rank the live components by evaluated mean return and prune the worst fraction."""
+        """Rank the live components by evaluated mean return and prune the worst fraction, or
+        postpone the prune (prune nothing) while the policy keeps no component's designs alive."""
         arrays = self._group_arrays("samples")
         scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
+        self.prune_postponed = not self.policy_keeps_designs_alive()
+        if self.prune_postponed:
+            survival = self.survival()
+            self.postponed_prunes.append({"step": self.step, "version": self.version,
+                                          "survival": {str(c): f for c, f in survival.items()},
+                                          "best_survival": max(survival.values()),
+                                          "needed": self.config.prune_min_survival,
+                                          "eval_returns": {str(c): r for c, r in scores.items()}})
+            self.evaluation, self.evaluating, self.eval_batches = None, False, []
+            return []
         pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
         self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
                                   "survivors": self.mixture.live_ids,
@@ -333,6 +364,7 @@ class OptimiserCore:
             "space": {"names": list(self.space.names), "lower": self.space.lower.tolist(),
                       "upper": self.space.upper.tolist(), "units": [p.unit for p in self.space.parameters]},
             "components": components, "ranking": self.ranking, "prune_events": self.prune_events,
+            "postponed_prunes": self.postponed_prunes,
             "recent_designs": recent, "n_updates": self.n_updates,
         }
 
@@ -346,7 +378,8 @@ class OptimiserCore:
             "np_rng": self.np_rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
             "allocation": self.allocation, "unclipped": self.unclipped, "epoch": self.epoch, "step": self.step,
             "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
-            "ranking": self.ranking, "prune_events": self.prune_events, "eval_count": self.eval_count,
+            "ranking": self.ranking, "prune_events": self.prune_events, "postponed_prunes": self.postponed_prunes,
+            "eval_count": self.eval_count,
             "last_update": self.last_update, "eval_steps": self.eval_steps,
         }
 
@@ -359,6 +392,7 @@ class OptimiserCore:
                      "ranking", "prune_events", "eval_count", "last_update"):
             setattr(self, name, state[name])
         self.eval_steps = state.get("eval_steps", 0)  # checkpoints of earlier versions did not count them
+        self.postponed_prunes = state.get("postponed_prunes", [])  # nor postponed prunes
         self.evaluation, self.evaluating, self.final_report, self.finished = None, False, None, False
         self.eval_batches = []
         self.observed = []

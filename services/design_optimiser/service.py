@@ -130,7 +130,12 @@ class OptimiserService:
                 if core.prune_due():
                     self.evaluate(final=False)
                     pruned = core.finish_prune_evaluation()
-                    log.info("step %d: pruned components %s, %d live", req["step"], pruned, core.n_live())
+                    if not core.prune_postponed:
+                        log.info("step %d: pruned components %s, %d live", req["step"], pruned, core.n_live())
+                    else:
+                        log.info("step %d: prune postponed: at most %.0f%% of a component's evaluation episodes "
+                                 "ran to the limit, %.0f%% needed", req["step"],
+                                 100 * core.postponed_prunes[-1]["best_survival"], 100 * core.config.prune_min_survival)
             else:
                 core.step, core.version = req["step"], req["version"]
             allocation = core.new_allocation(req["version"])

@@ -277,6 +277,7 @@ class MonitorState:
             "return_range": rng,
             "ranking": list(dist.get("ranking") or []) if dist else [],
             "prune_events": list(dist.get("prune_events") or []) if dist else [],
+            "postponed_prunes": list(dist.get("postponed_prunes") or []) if dist else [],
             "curve": {"step": list(self.curve_step), "mean_return_100": list(self.curve_return)},
             "metrics": dict(self.metrics),
             "summary": self.summary,

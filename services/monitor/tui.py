@@ -70,6 +70,9 @@ def render(s: dict, width: int = 100) -> str:
             diff = "" if c["decision"] == "best" else f"  vs best {c['diff_mean']:+,.1f}" + (
                 "" if c["diff_sem"] is None else f" ± {c['diff_sem']:,.1f}")
             lines.append(f"    c{c['id']:<3} {c['mean']:,.1f}{sem}{diff}  {c['decision']}")
+    for p in (s.get("postponed_prunes") or [])[-3:]:
+        lines.append(f"  step {p['step']:,} (v{p['version']}): prune postponed, at most {p['best_survival']:.0%} of a "
+                     f"component's evaluation episodes ran to the limit ({p['needed']:.0%} needed)")
     designs = s.get("designs") or []
     if designs:
         best = max(designs, key=lambda d: d["return"])

@@ -19,6 +19,8 @@ def parser() -> argparse.ArgumentParser:
                                 "(resumable) and aggregate them into figures, study.md and study.json")
     p.add_argument("case", nargs="?", help=f"case study: {case_names()} (coaegis cases lists them), or --env")
     p.add_argument("--seeds", type=int, default=5, help="number of seeds: runs seeds 0..N-1 (default 5)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="with --seeds N, run seeds K..K+N-1 instead (default 0)")
     p.add_argument("--modes", default="gmm,uniform", help="comma-separated modes (default gmm,uniform)")
     p.add_argument("--design", default="", help="the design for mode fixed, e.g. k=0.5,c=-0.2")
     p.add_argument("--out", metavar="DIR", help="study directory (default studies/CASE)")
@@ -117,7 +119,7 @@ def run_study(argv: list[str]) -> int:
     args = parse_case_args(parser(), argv)
     out = Path(args.out) if args.out else Path("studies") / args.case
     try:
-        spec = StudySpec(case=args.case, seeds=seed_range(args.seeds), modes=parse_modes(args.modes),
+        spec = StudySpec(case=args.case, seeds=seed_range(args.seeds, args.first_seed), modes=parse_modes(args.modes),
                          design=args.design, total_steps=args.total_steps, sets=tuple(args.set))
         if args.evaluate != 0 and args.evaluate < 2:
             raise StudyError(f"--evaluate: must be 0 (off) or >= 2 episodes (got {args.evaluate})")

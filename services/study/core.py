@@ -62,11 +62,14 @@ def run_name(case: str, mode: str, seed: int) -> str:
     return f"{case}-{mode}-s{seed}"
 
 
-def seed_range(n: int) -> tuple[int, ...]:
-    """--seeds N means seeds 0..N-1, so growing N later reuses the runs already made."""
+def seed_range(n: int, first: int = 0) -> tuple[int, ...]:
+    """--seeds N means seeds 0..N-1, so growing N later reuses the runs already made; with
+    --first-seed K, seeds K..K+N-1 (new seeds for a check out of sample)."""
     if n < 1:
         raise StudyError(f"--seeds: must be >= 1 (got {n})")
-    return tuple(range(n))
+    if first < 0:
+        raise StudyError(f"--first-seed: must be >= 0 (got {first})")
+    return tuple(range(first, first + n))
 
 
 def parse_modes(text: str) -> tuple[str, ...]:
