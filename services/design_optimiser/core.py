@@ -290,11 +290,10 @@ class OptimiserCore:
         arrays = self._group_arrays("samples")
         scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
+        survival = {str(c): f for c, f in self.survival().items()}
         self.prune_postponed = not self.policy_keeps_designs_alive()
         if self.prune_postponed:
-            survival = self.survival()
-            self.postponed_prunes.append({"step": self.step, "version": self.version,
-                                          "survival": {str(c): f for c, f in survival.items()},
+            self.postponed_prunes.append({"step": self.step, "version": self.version, "survival": survival,
                                           "best_survival": max(survival.values()),
                                           "needed": self.config.prune_min_survival,
                                           "eval_returns": {str(c): r for c, r in scores.items()}})
@@ -303,7 +302,7 @@ class OptimiserCore:
         pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
         self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
                                   "survivors": self.mixture.live_ids,
-                                  "eval_returns": {str(c): r for c, r in scores.items()},
+                                  "eval_returns": {str(c): r for c, r in scores.items()}, "survival": survival,
                                   "components": component_records(arrays, pruned),
                                   "batches": len(self.eval_batches) + 1,
                                   "unresolved": [list(p) for p in unresolved_pairs(

@@ -215,10 +215,27 @@ function pruneTable(e) {
   return table;
 }
 
+/* A prune that waited for the policy (prune_min_survival): nothing dropped. */
+function postponedEntry(p) {
+  const li = document.createElement("li");
+  li.className = "postponed";
+  li.textContent = `step ${fmt(p.step)} (v${p.version}): prune postponed · at most ` +
+    `${Math.round(100 * p.best_survival)}% of a component's evaluation episodes ran to the limit, ` +
+    `${Math.round(100 * p.needed)}% needed`;
+  return li;
+}
+
 function renderPrunes(s) {
   const ol = $("prune-log");
   ol.innerHTML = "";
-  for (const e of [...(s.prune_events || [])].reverse()) {
+  const entries = [...(s.prune_events || []).map((e) => [e.step, 1, e]),
+    ...(s.postponed_prunes || []).map((p) => [p.step, 0, p])];
+  entries.sort((a, b) => b[0] - a[0] || b[1] - a[1]);  // latest first
+  for (const [, isPrune, e] of entries) {
+    if (!isPrune) {
+      ol.appendChild(postponedEntry(e));
+      continue;
+    }
     const li = document.createElement("li");
     const head = document.createElement("div");
     head.textContent = `step ${fmt(e.step)} (v${e.version}): pruned ${e.pruned.join(", ") || "none"} → ` +
