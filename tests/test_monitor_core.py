@@ -31,11 +31,12 @@ def component(cid: int, mean, cov, pruned_at=None) -> dict:
 
 
 def distribution(step=0, epoch=0, phase="freeze", components=None, designs=(), prune_events=(), space=SPACE2,
-                 version=None) -> dict:
+                 version=None, postponed_prunes=()) -> dict:
     """A distribution message as the monitor receives it: encoded and decoded like on the bus."""
     fields = {"step": step, "version": step // 2048 if version is None else version, "epoch": epoch, "phase": phase,
               "mode": "gmm", "space": space, "components": components or [], "ranking": [],
-              "prune_events": list(prune_events), "postponed_prunes": [], "recent_designs": list(designs), "n_updates": epoch}
+              "prune_events": list(prune_events), "postponed_prunes": list(postponed_prunes),
+              "recent_designs": list(designs), "n_updates": epoch}
     return messages.decode("distribution", messages.encode("distribution", fields))
 
 
@@ -240,7 +241,10 @@ def test_tui_render_shows_the_state():
                                                               "diff_mean": -20.25, "diff_sem": 0.5,
                                                               "decision": "pruned"}]}],
                                           designs=[{"design": [0.25, -0.5], "return": -12.0, "component": 0,
-                                                    "epoch": 4}]))
+                                                    "epoch": 4}],
+                                          postponed_prunes=[{"step": 6144, "version": 3, "survival": {"0": 0.25},
+                                                             "best_survival": 0.25, "needed": 0.5,
+                                                             "eval_returns": {"0": -50.0}}]))
     text = render(state.snapshot(), width=120)
     lines = text.splitlines()
     assert all(len(line) <= 120 for line in lines)
@@ -254,6 +258,8 @@ def test_tui_render_shows_the_state():
     assert "step 4,096 (v2): pruned [1] -> survivors [0, 2, 3]" in text
     assert "c2   -10.0 ± 1.5  best" in text and "c1   -30.2 ± 2.0  vs best -20.2 ± 0.5  pruned" in text
     assert "best at k=+0.25, c=-0.5" in text
+    assert ("step 6,144 (v3): prune postponed, at most 25% of a component's evaluation episodes ran to the limit "
+            "(50% needed)") in text
     narrow = render(state.snapshot(), width=40)
     assert max(len(line) for line in narrow.splitlines()) <= 40
     assert progress_bar(None, 4) == "[????]" and progress_bar(1.5, 4).startswith("[####]")
