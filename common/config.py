@@ -67,11 +67,11 @@ class RunConfig:
     eval_margin: float = 0.1
     """Adaptive evaluation: indifference margin, as a fraction of the per-episode standard deviation of
     the evaluation's returns; two components whose paired interval lies within it are tied."""
-    prune_min_survival: float = 0.0
+    prune_min_length: float = 0.0
     """Prune only once the policy keeps designs alive: a scheduled prune goes ahead only if some
-    live component has at least this fraction of its evaluation episodes running to the episode
-    limit (not ended early by the env's termination: a crash, a divergence). Otherwise the
-    evaluation is recorded as a postponed prune, nothing is dropped, and the prune waits for
+    live component's evaluation episodes last on average at least this fraction of the episode
+    limit (episodes the env terminates early, by a crash or a divergence, are short). Otherwise
+    the evaluation is recorded as a postponed prune, nothing is dropped, and the prune waits for
     the next N_prune boundary. 0: the paper's schedule, which prunes whatever the policy does."""
     final_phase: str = "sample"
     """What mode=gmm trains on once the last prune has left one component: "sample" designs from
@@ -128,7 +128,7 @@ class RunConfig:
         need(self.outer_weights in OUTER_WEIGHTS, "outer_weights", f"must be one of {', '.join(OUTER_WEIGHTS)}")
         need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
         need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")
-        need(0.0 <= self.prune_min_survival <= 1.0, "prune_min_survival", "must be in [0, 1]")
+        need(0.0 <= self.prune_min_length <= 1.0, "prune_min_length", "must be in [0, 1]")
         need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
         need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
         if not isinstance(self.case_params, dict):
@@ -207,7 +207,7 @@ class RunConfig:
 # RunConfig fields that only the outer loop of modes gmm and uniform reads. A fixed-mode run
 # trains bit for bit the same whatever they are (tested), so a fixed run (a sweep's point) made
 # at one preset stands for one made at another that differs only in these.
-OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_survival", "eval_max_batches",
+OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "eval_max_batches",
                      "eval_z", "eval_margin", "final_phase", "design_lr", "design_steps_per_update", "outer_weights",
                      "init_std_fraction")
 

@@ -407,45 +407,49 @@ def test_adaptive_evaluation_stops_once_separated_and_runs_to_the_cap_on_a_coin_
 
 
 def test_a_prune_waits_until_the_policy_keeps_some_components_designs_alive():
-    """prune_min_survival: while every evaluation episode ends early (the env terminated it), the
+    """prune_min_length: while every evaluation episode ends early (the env terminated it), the
     scheduled prune drops nothing and is recorded as postponed; the next N_prune boundary tries
     again. Without it (the paper's schedule) the same evaluations prune on time."""
-    def crash_before_100k(step, n):  # every episode of the first evaluation ends at step 128 of 256
-        return np.full(n, 128 if step < 100_000 else 256, np.int32)
+    def crash_before_100k(step, n):  # every episode of the first evaluation ends at step 64 of 256
+        return np.full(n, 64 if step < 100_000 else 256, np.int32)
 
-    config = build_config("smd", overrides={"prune_min_survival": 0.5})
+    config = build_config("smd", overrides={"prune_min_length": 0.5})
     core, prunes, _ = drive_schedule(config, crash_before_100k)
     assert prunes == [(122_880, 4), (184_320, 2), (245_760, 1)]  # each one boundary later
     (postponed,) = core.postponed_prunes
     assert postponed["step"] == 61_440 and postponed["needed"] == 0.5
-    assert postponed["best_survival"] == 0.0 and set(postponed["survival"].values()) == {0.0}
-    assert sorted(postponed["survival"]) == sorted(postponed["eval_returns"]) == [str(c) for c in range(8)]
+    assert postponed["best_length_share"] == 0.25 and set(postponed["length_share"].values()) == {0.25}
+    assert set(postponed["survival"].values()) == {0.0}
+    assert sorted(postponed["length_share"]) == sorted(postponed["eval_returns"]) == [str(c) for c in range(8)]
     assert [e["step"] for e in core.prune_events] == [p for p, _ in prunes]
+    assert all(set(e["length_share"].values()) == set(e["survival"].values()) == {1.0} for e in core.prune_events)
     assert core.distribution_state()["postponed_prunes"] == [postponed]
     paper, paper_prunes, _ = drive_schedule(build_config("smd"), crash_before_100k)
     assert paper_prunes == [(61_440, 4), (122_880, 2), (184_320, 1)] and paper.postponed_prunes == []
-    with pytest.raises(Exception, match="prune_min_survival"):
-        build_config("smd", overrides={"prune_min_survival": 1.5})
+    with pytest.raises(Exception, match="prune_min_length"):
+        build_config("smd", overrides={"prune_min_length": 1.5})
 
 
-def test_one_component_surviving_often_enough_lets_the_prune_go_ahead():
-    def survival_test(lengths_of_component_0, needed):
-        core = gmm_core(eval_max_batches=1, prune_min_survival=needed)
+def test_one_component_living_long_enough_lets_the_prune_go_ahead():
+    def lengths_test(lengths_of_component_0, needed):
+        core = gmm_core(eval_max_batches=1, prune_min_length=needed)
         request = core.start_evaluation(["w"])
         n = len(request["designs"])
-        lengths = np.full(n, 100, np.int32)  # every episode terminated early ...
+        lengths = np.full(n, 64, np.int32)  # every episode terminated a quarter of the way ...
         lengths[:4] = lengths_of_component_0  # ... but component 0's (items 0-3)
         core.add_eval_result({"request": request["request"], "worker": "w", "items": np.arange(n, dtype=np.int32),
                               "returns": -np.arange(n, dtype=np.float64), "lengths": lengths})
-        survival = core.survival()
-        return core, survival, core.finish_prune_evaluation()
+        shares, survival = core.length_share(), core.survival()
+        return core, shares, survival, core.finish_prune_evaluation()
 
-    core, survival, pruned = survival_test([256, 256, 100, 100], 0.5)  # 2 of 4 ran to the limit: exactly enough
-    assert survival == {0: 0.5, **{c: 0.0 for c in range(1, 8)}}
+    # on average half the limit (one episode ran to it): exactly enough
+    core, shares, survival, pruned = lengths_test([256, 128, 64, 64], 0.5)
+    assert shares == {0: 0.5, **{c: 0.25 for c in range(1, 8)}}
+    assert survival == {0: 0.25, **{c: 0.0 for c in range(1, 8)}}
     assert not core.prune_postponed and len(pruned) == 4 and core.postponed_prunes == []
-    core, _, pruned = survival_test([256, 100, 100, 255], 0.5)  # 1 of 4: one step short is not the limit
+    core, _, _, pruned = lengths_test([256, 128, 64, 63], 0.5)  # one step short on average
     assert core.prune_postponed and pruned == [] and core.mixture.n_live == 8
-    assert core.postponed_prunes[0]["best_survival"] == 0.25
+    assert core.postponed_prunes[0]["best_length_share"] == pytest.approx(511 / 1024)
     assert not core.evaluating and core.evaluation is None  # the next prune starts a new evaluation
     # the state survives a checkpoint
     again = OptimiserCore(core.config, get_case("smd"))
@@ -454,13 +458,13 @@ def test_one_component_surviving_often_enough_lets_the_prune_go_ahead():
 
 
 def test_a_postponed_prune_flies_one_batch_however_unresolved():
-    core = gmm_core(prune_min_survival=0.5)  # adaptive, up to 5 batches
+    core = gmm_core(prune_min_length=0.5)  # adaptive, up to 5 batches
     request = core.start_evaluation(["w"])
     n = len(request["designs"])
     core.add_eval_result({"request": request["request"], "worker": "w", "items": np.arange(n, dtype=np.int32),
                           "returns": np.random.default_rng(0).normal(-100.0, 50.0, n),
                           "lengths": np.full(n, 10, np.int32)})
-    assert not core.more_evaluation_needed()  # a coin toss, but nothing survives: no prune to resolve
+    assert not core.more_evaluation_needed()  # a coin toss, but nothing lives long: no prune to resolve
     assert core.finish_prune_evaluation() == [] and core.prune_postponed
 
 

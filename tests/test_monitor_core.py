@@ -242,8 +242,9 @@ def test_tui_render_shows_the_state():
                                                               "decision": "pruned"}]}],
                                           designs=[{"design": [0.25, -0.5], "return": -12.0, "component": 0,
                                                     "epoch": 4}],
-                                          postponed_prunes=[{"step": 6144, "version": 3, "survival": {"0": 0.25},
-                                                             "best_survival": 0.25, "needed": 0.5,
+                                          postponed_prunes=[{"step": 6144, "version": 3, "survival": {"0": 0.0},
+                                                             "length_share": {"0": 0.25},
+                                                             "best_length_share": 0.25, "needed": 0.5,
                                                              "eval_returns": {"0": -50.0}}]))
     text = render(state.snapshot(), width=120)
     lines = text.splitlines()
@@ -258,7 +259,7 @@ def test_tui_render_shows_the_state():
     assert "step 4,096 (v2): pruned [1] -> survivors [0, 2, 3]" in text
     assert "c2   -10.0 ± 1.5  best" in text and "c1   -30.2 ± 2.0  vs best -20.2 ± 0.5  pruned" in text
     assert "best at k=+0.25, c=-0.5" in text
-    assert ("step 6,144 (v3): prune postponed, at most 25% of a component's evaluation episodes ran to the limit "
+    assert ("step 6,144 (v3): prune postponed, evaluation episodes lasted at most 25% of the limit on average "
             "(50% needed)") in text
     narrow = render(state.snapshot(), width=40)
     assert max(len(line) for line in narrow.splitlines()) <= 40

@@ -1,10 +1,10 @@
-"""prune_min_survival end to end: a real pitch-plunge-flap run over Zenoh whose young policy lets
+"""prune_min_length end to end: a real pitch-plunge-flap run over Zenoh whose young policy lets
 some evaluation episodes end early (the aerofoil diverges), and the monitor replaying it in
 headless Chromium.
 
 The run is short (32 768 steps, a prune due every outer iteration past a one-round warm start),
-and asks for 90 % of some component's evaluation episodes to run to the limit, so at seed 0 it
-both prunes and postpones (the pure rule is tested in test_cores.py).
+and asks that some component's evaluation episodes last 90 % of the limit on average, so at
+seed 0 it both prunes and postpones (the pure rule is tested in test_cores.py).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from runs import coaegis
 NEEDED = 0.9
 RUN = ["run", "ppf", "--workers", "2", "--seed", "0", "--no-progress", "--total-steps", "32768",
        "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=2", "--set", "n_freeze=1", "--set", "n_prune=1",
-       "--set", "n_eval=4", "--set", f"prune_min_survival={NEEDED}"]
+       "--set", "n_eval=4", "--set", f"prune_min_length={NEEDED}"]
 pytestmark = pytest.mark.timeout(300)
 
 
@@ -43,11 +43,14 @@ def test_prunes_wait_for_the_policy_and_each_decision_follows_the_rule(run_dir):
     prunes, postponed = state["prune_events"], state["postponed_prunes"]
     assert prunes and postponed, (len(prunes), len(postponed))  # the scenario exercises both sides
     for p in postponed:
-        assert p["needed"] == NEEDED and p["best_survival"] == max(p["survival"].values()) < NEEDED
-        assert sorted(p["survival"]) == sorted(p["eval_returns"])  # every live component was flown
+        assert p["needed"] == NEEDED and p["best_length_share"] == max(p["length_share"].values()) < NEEDED
+        assert sorted(p["length_share"]) == sorted(p["survival"]) == sorted(p["eval_returns"])  # every live one
     for e in prunes:
-        assert max(e["survival"].values()) >= NEEDED and e["pruned"]
-        assert sorted(e["survival"]) == sorted(str(c) for c in e["pruned"] + e["survivors"])
+        assert max(e["length_share"].values()) >= NEEDED and e["pruned"]
+        assert sorted(e["length_share"]) == sorted(str(c) for c in e["pruned"] + e["survivors"])
+        # a component whose every episode ran to the limit lived the whole limit, and no longer
+        assert all(e["length_share"][c] == 1.0 for c, f in e["survival"].items() if f == 1.0)
+        assert max(e["length_share"].values()) <= 1.0
     # every evaluation is one or the other, at its own step; a postponed one drops nothing
     steps = [e["step"] for e in prunes] + [p["step"] for p in postponed]
     assert len(set(steps)) == len(steps)
@@ -56,7 +59,7 @@ def test_prunes_wait_for_the_policy_and_each_decision_follows_the_rule(run_dir):
         if kind == "prune":
             live_at = len(next(e for e in prunes if e["step"] == step)["survivors"])
         else:
-            assert len(next(p for p in postponed if p["step"] == step)["survival"]) == live_at
+            assert len(next(p for p in postponed if p["step"] == step)["length_share"]) == live_at
     log = (run_dir / "logs" / "optimiser.log").read_text()
     assert log.count("prune postponed") == len(postponed)
     assert json.loads((run_dir / "summary.json").read_text())["total_steps"] == 32768
@@ -105,6 +108,7 @@ def test_the_monitor_lists_postponed_prunes_among_the_prunes(run_dir):
         state["prune_events"]), entries
     for text, p in zip(postponed, sorted(state["postponed_prunes"], key=lambda p: -p["step"])):
         assert text.startswith(f"step {p['step']:,}") and "prune postponed" in text, text
-        assert f"at most {round(100 * p['best_survival'])}%" in text and f"{round(100 * NEEDED)}% needed" in text
+        assert f"at most {round(100 * p['best_length_share'])}% of the limit" in text, text
+        assert f"{round(100 * NEEDED)}% needed" in text, text
     logged = [int(text.split()[1].replace(",", "")) for _, text in entries]
     assert logged == sorted(logged, reverse=True)  # latest first, prunes and postponements interleaved

@@ -6,8 +6,8 @@ schedule: every N_inner policy versions an outer iteration ends; past the warm s
 updates the mixture on the episodes completed since the last update; every N_prune outer
 iterations (past the warm start, while more than one component lives) it evaluates every
 live component with N_eval fresh designs under the deterministic policy and prunes the
-worst fraction, unless (prune_min_survival) the policy does not yet keep any component's
-designs alive, when the prune is recorded as postponed. Then it samples new designs for
+worst fraction, unless (prune_min_length) the policy does not yet keep any component's
+designs alive for long, when the prune is recorded as postponed. Then it samples new designs for
 every slot.
 
 Pure: the service shell feeds it episodes and evaluation results and asks the questions
@@ -53,7 +53,7 @@ class OptimiserCore:
         self.incarnation = ""  # the learner we answer
         self.ranking: list[dict] = []
         self.prune_events: list[dict] = []
-        self.postponed_prunes: list[dict] = []  # evaluations that found no component's designs surviving
+        self.postponed_prunes: list[dict] = []  # evaluations whose episodes all ended too early for a prune
         self.prune_postponed = False  # the last prune evaluation postponed its prune
         self.recent = deque(maxlen=512)
         self.last_update: dict = {}
@@ -278,11 +278,16 @@ class OptimiserCore:
         lengths = self._group_arrays("samples", "lengths")
         return {c: float((n >= self.case.episode_steps).mean()) for c, n in lengths.items()}
 
+    def length_share(self) -> dict[int, float]:
+        """Each live component's mean evaluation episode length, as a fraction of the episode limit."""
+        lengths = self._group_arrays("samples", "lengths")
+        return {c: float(n.mean() / self.case.episode_steps) for c, n in lengths.items()}
+
     def policy_keeps_designs_alive(self) -> bool:
-        """prune_min_survival: some component's designs survive often enough for a prune. Below
-        it the policy still fails on every component, and the ranking says more about how a
-        design fails than about how well it can be flown."""
-        return max(self.survival().values()) >= self.config.prune_min_survival
+        """prune_min_length: some component's designs are kept alive long enough for a prune.
+        Below it the policy ends every component's episodes early (crashes, divergences), and
+        the ranking says more about how soon a design fails than about how well it can be flown."""
+        return max(self.length_share().values()) >= self.config.prune_min_length
 
     def finish_prune_evaluation(self) -> list[int]:
         """Rank the live components by evaluated mean return and prune the worst fraction, or
@@ -290,19 +295,20 @@ class OptimiserCore:
         arrays = self._group_arrays("samples")
         scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
-        survival = {str(c): f for c, f in self.survival().items()}
+        lived = {"length_share": {str(c): f for c, f in self.length_share().items()},
+                 "survival": {str(c): f for c, f in self.survival().items()}}
         self.prune_postponed = not self.policy_keeps_designs_alive()
         if self.prune_postponed:
-            self.postponed_prunes.append({"step": self.step, "version": self.version, "survival": survival,
-                                          "best_survival": max(survival.values()),
-                                          "needed": self.config.prune_min_survival,
+            self.postponed_prunes.append({"step": self.step, "version": self.version, **lived,
+                                          "best_length_share": max(lived["length_share"].values()),
+                                          "needed": self.config.prune_min_length,
                                           "eval_returns": {str(c): r for c, r in scores.items()}})
             self.evaluation, self.evaluating, self.eval_batches = None, False, []
             return []
         pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
         self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
                                   "survivors": self.mixture.live_ids,
-                                  "eval_returns": {str(c): r for c, r in scores.items()}, "survival": survival,
+                                  "eval_returns": {str(c): r for c, r in scores.items()}, **lived,
                                   "components": component_records(arrays, pruned),
                                   "batches": len(self.eval_batches) + 1,
                                   "unresolved": [list(p) for p in unresolved_pairs(

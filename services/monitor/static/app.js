@@ -215,13 +215,12 @@ function pruneTable(e) {
   return table;
 }
 
-/* A prune that waited for the policy (prune_min_survival): nothing dropped. */
+/* A prune that waited for the policy (prune_min_length): nothing dropped. */
 function postponedEntry(p) {
   const li = document.createElement("li");
   li.className = "postponed";
-  li.textContent = `step ${fmt(p.step)} (v${p.version}): prune postponed · at most ` +
-    `${Math.round(100 * p.best_survival)}% of a component's evaluation episodes ran to the limit, ` +
-    `${Math.round(100 * p.needed)}% needed`;
+  li.textContent = `step ${fmt(p.step)} (v${p.version}): prune postponed · evaluation episodes lasted at most ` +
+    `${Math.round(100 * p.best_length_share)}% of the limit on average, ${Math.round(100 * p.needed)}% needed`;
   return li;
 }
 
