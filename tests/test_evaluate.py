@@ -90,3 +90,62 @@ def test_evaluate_flies_under_changed_case_parameters_and_names_a_bad_one(short_
     assert result.returncode == 2 and "case_params.f_maks: unknown field (allowed: " in result.stderr
     assert "f_max, " in result.stderr  # the allowed fields are SMDParams'
     assert "nothing was flown" in result.stderr
+
+
+def test_evaluate_flies_each_policy_on_another_design_when_asked(short_run, tmp_path):
+    """--design and --design-of fly the run's policy on a design other than its own best: on the
+    run's own design it gives the plain evaluation's returns exactly, on another design other
+    returns, and the row says which design was flown and that the optimiser never scored it."""
+    run_dir, summary = short_run
+    own_text = ",".join(f"{k}={v!r}" for k, v in summary["best_design"].items())
+    plain, same, other, of = (tmp_path / f"{n}.json" for n in ("plain", "same", "other", "of"))
+    assert evaluate(str(run_dir), "--episodes", "4", "--json", str(plain)).returncode == 0
+    assert evaluate(str(run_dir), "--episodes", "4", "--json", str(same), "--design", own_text).returncode == 0
+    (a,), (b,) = json.loads(plain.read_text()), json.loads(same.read_text())
+    assert b["returns"] == a["returns"] and b["flies_own_design"] and a["flies_own_design"]
+    k, c = summary["best_design"]["k"], summary["best_design"]["c"]
+    elsewhere = {"k": -0.9 if k > 0 else 0.9, "c": -0.9 if c > 0 else 0.9}
+    text = ",".join(f"{n}={v}" for n, v in elsewhere.items())
+    result = evaluate(str(run_dir), "--episodes", "4", "--json", str(other), "--design", text)
+    assert result.returncode == 0, result.stderr
+    assert f"Each policy flown on {text} in place of its run's own best design." in result.stdout
+    [row] = json.loads(other.read_text())
+    assert row["design"] == elsewhere and row["own_design"] == summary["best_design"]
+    assert not row["flies_own_design"] and row["returns"] != a["returns"]
+    assert f"| k={elsewhere['k']:.4g}, c={elsewhere['c']:.4g} |" in result.stdout  # the design flown
+    assert f"{summary['best_eval_return']:,.1f}" not in result.stdout  # the optimiser never scored it
+    # another run's best design: only its summary.json is read
+    donor = tmp_path / "donor"
+    donor.mkdir()
+    (donor / "summary.json").write_text(json.dumps({"run": "donor", "best_design": elsewhere}))
+    result = evaluate(str(run_dir), "--episodes", "4", "--json", str(of), "--design-of", str(donor))
+    assert result.returncode == 0, result.stderr
+    assert f"Each policy flown on the best design of {donor} in place" in result.stdout
+    [row_of] = json.loads(of.read_text())
+    assert row_of["returns"] == row["returns"] and row_of["design"] == elsewhere
+
+
+def test_evaluate_refuses_a_design_it_cannot_fly_before_flying_anything(short_run, tmp_path):
+    run_dir, _ = short_run
+    out = tmp_path / "out.json"
+    result = evaluate(str(run_dir), "--episodes", "4", "--json", str(out), "--design", "k=3,c=0")
+    assert result.returncode == 2 and f"{run_dir}: --design: " in result.stderr and "'k'" in result.stderr
+    assert "nothing was flown" in result.stderr and not out.exists()
+    result = evaluate(str(run_dir), "--episodes", "4", "--design", "feather")  # the glider's, not smd's
+    assert result.returncode == 2 and "--design: " in result.stderr and "nothing was flown" in result.stderr
+    result = evaluate(str(run_dir), "--episodes", "4", "--design-of", str(tmp_path / "nowhere"))
+    assert result.returncode == 2 and "--design-of: " in result.stderr and "not a finished run" in result.stderr
+    glider = tmp_path / "glider"
+    glider.mkdir()
+    (glider / "summary.json").write_text(json.dumps({"run": "g", "best_design": {"s_ref": 0.1, "aspect_ratio": 9.0}}))
+    result = evaluate(str(run_dir), "--episodes", "4", "--design-of", str(glider))
+    assert result.returncode == 2 and "does not fit its smd design space" in result.stderr
+    assert "unknown parameter(s) 's_ref', 'aspect_ratio'" in result.stderr
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "summary.json").write_text(json.dumps({"run": "o", "best_design": {"k": 0.5, "c": -1.5}}))
+    result = evaluate(str(run_dir), "--episodes", "4", "--design-of", str(outside))
+    assert result.returncode == 2 and "k=0.5, c=-1.5, lies outside its smd design space" in result.stderr
+    result = evaluate(str(run_dir), "--design", "k=0,c=0", "--design-of", str(outside))
+    assert result.returncode == 2 and "not allowed with argument" in result.stderr
+    assert not out.exists()

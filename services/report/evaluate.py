@@ -7,7 +7,10 @@ biased upwards (the winner's curse); gmm scores its few live components and fixe
 design. Flying every run's chosen design on the same fresh episodes (common random numbers:
 the episode seeds depend only on `--seed` and the episode's index) gives numbers that compare
 across modes and seeds. `--case-param FIELD=VALUE` flies them under changed case parameters,
-e.g. runs trained with the ppf terminal penalty scored on the paper's reward.
+e.g. runs trained with the ppf terminal penalty scored on the paper's reward. `--design` or
+`--design-of RUN_DIR` flies each run's policy on another design than its own (a named design,
+"name=value,..." or another run's best design): whether a policy flies a design well is then
+told apart from whether the design is good.
 """
 
 from __future__ import annotations
@@ -62,11 +65,21 @@ def episode_seeds(episodes: int, seed: int = 0) -> np.ndarray:
     return np.array([slot_seed(seed, j, REEVALUATION_STREAM) for j in range(episodes)], np.uint64)
 
 
-def prepare(run_dir: str | Path, case_params: dict | None = None) -> tuple[dict, RunConfig, CaseSpec, Policy,
-                                                                           np.ndarray]:
+def best_design_of(run_dir: str | Path) -> dict:
+    """The finished run's best design {name: value}, from its summary.json."""
+    try:
+        return dict(json.loads((Path(run_dir) / "summary.json").read_text())["best_design"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise EvaluateError(f"{run_dir}: not a finished run (summary.json with best_design: {exc})") from None
+
+
+def prepare(run_dir: str | Path, case_params: dict | None = None, design: str | dict | None = None
+            ) -> tuple[dict, RunConfig, CaseSpec, Policy, np.ndarray]:
     """Everything reevaluate needs from a finished run: (summary, config, case, final policy,
-    best design as a vector); raises EvaluateError naming the directory and what is missing.
-    case_params: see load_final_policy."""
+    the design to fly as a vector); raises EvaluateError naming the directory and what is
+    missing. case_params: see load_final_policy. design: fly this design instead of the run's
+    best, given as the case's design text ("name=value,..." or a named design) or as
+    {name: value}; it must lie in the run's design space."""
     run_dir = Path(run_dir)
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
@@ -75,10 +88,24 @@ def prepare(run_dir: str | Path, case_params: dict | None = None) -> tuple[dict,
         raise EvaluateError(f"{run_dir}: not a finished run (summary.json with best_design: {exc})") from None
     config, case, policy = load_final_policy(run_dir, case_params)
     try:
-        design = case.design_space.from_mapping(best)
+        vector = case.design_space.from_mapping(best)
     except (KeyError, ValueError) as exc:
         raise EvaluateError(f"{run_dir}: best_design does not fit the {config.case} design space ({exc})") from None
-    return summary, config, case, policy, design
+    if isinstance(design, str):
+        try:
+            vector = case.parse_design(design)
+        except ValueError as exc:
+            raise EvaluateError(f"{run_dir}: --design: {exc}") from None
+    elif design is not None:
+        try:
+            vector = case.design_space.from_mapping(design)
+        except (KeyError, ValueError) as exc:
+            raise EvaluateError(f"{run_dir}: the design to fly does not fit its {config.case} design space "
+                                f"({exc})") from None
+        if not case.design_space.contains(vector):
+            raise EvaluateError(f"{run_dir}: the design to fly, {_design_text(design)}, lies outside its "
+                                f"{config.case} design space")
+    return summary, config, case, policy, vector
 
 
 def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None,
@@ -94,8 +121,11 @@ def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np
     episodes = len(seeds)
     returns, lengths = evaluate_designs(case, policy, np.repeat(design[None], episodes, axis=0), seeds)
     std = float(returns.std(ddof=1)) if episodes > 1 else math.nan
+    flown = dict(zip(case.design_space.names, map(float, design)))
+    own = dict(summary["best_design"])
     return {"run": summary.get("run", run_dir.name), "path": str(run_dir), "case": config.case, "mode": config.mode,
-            "seed": config.seed, "case_params": dict(config.case_params), "design": dict(summary["best_design"]),
+            "seed": config.seed, "case_params": dict(config.case_params), "design": flown,
+            "own_design": own, "flies_own_design": bool(np.allclose(design, case.design_space.from_mapping(own))),
             "optimiser_return": summary.get("best_eval_return"), "episodes": episodes, "mean": float(returns.mean()),
             "std": std, "sem": std / math.sqrt(episodes), "mean_length": float(lengths.mean()),
             "returns": returns.tolist()}
@@ -140,7 +170,9 @@ def table(results: list[dict]) -> str:
     lines = ["| run | mode | seed | design | optimiser's evaluation | fresh episodes: mean ± s.e. | std "
              "| mean length |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
-        opt = "–" if r["optimiser_return"] is None else f"{r['optimiser_return']:,.1f}"
+        # the optimiser scored the run's own design; another design flown has no such score
+        mine = r.get("flies_own_design", True)
+        opt = "–" if r["optimiser_return"] is None or not mine else f"{r['optimiser_return']:,.1f}"
         lines.append(f"| {r['run']} | {r['mode']} | {r['seed']} | {_design_text(r['design'])} | {opt} | "
                      f"{r['mean']:,.1f} ± {r['sem']:,.1f} | {r['std']:,.1f} | {r['mean_length']:.0f} |")
     modes = sorted({r["mode"] for r in results})
@@ -150,7 +182,8 @@ def table(results: list[dict]) -> str:
         rs = [r for r in results if r["mode"] == mode]
         means = np.array([r["mean"] for r in rs])
         spread = f" ± {means.std(ddof=1):,.1f}" if len(rs) > 1 else ""
-        opts = [r["optimiser_return"] for r in rs if r["optimiser_return"] is not None]
+        opts = [r["optimiser_return"] for r in rs
+                if r["optimiser_return"] is not None and r.get("flies_own_design", True)]
         opt = f"{np.mean(opts):,.1f}" if opts else "–"
         lines.append(f"| {mode} | {len(rs)} | {means.mean():,.1f}{spread} | {opt} |")
     return "\n".join(lines)
@@ -164,6 +197,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--json", metavar="FILE", help="also write every return to FILE")
     p.add_argument("--case-param", action="append", default=[], metavar="FIELD=VALUE",
                    help="fly under this case parameter instead of the run's own (as --set case_params.FIELD)")
+    other = p.add_mutually_exclusive_group()
+    other.add_argument("--design", metavar="DESIGN",
+                       help="fly each run's policy on this design instead of its own: name=value,... or a named "
+                            "design of the case (e.g. the glider's feather)")
+    other.add_argument("--design-of", metavar="OTHER_RUN",
+                       help="fly each run's policy on the best design of this finished run instead of its own")
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
@@ -173,13 +212,19 @@ def main(argv: list[str] | None = None) -> None:
         case_params = parse_set(args.case_param)
     except ConfigError as exc:
         p.exit(2, f"error: --case-param: {exc}\n")
+    design = args.design
+    if args.design_of is not None:
+        try:
+            design = best_design_of(args.design_of)
+        except EvaluateError as exc:
+            p.exit(2, f"error: --design-of: {exc}\n")
     torch.set_num_threads(1)
     # Every directory is checked before any is flown, so one bad directory costs no flying time
     # and the message lists all of them.
     prepared, errors = [], []
     for run in args.runs:
         try:
-            prepared.append(prepare(run, case_params))
+            prepared.append(prepare(run, case_params, design))
         except EvaluateError as exc:
             errors.append(str(exc))
     if errors:
@@ -191,6 +236,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"evaluated {results[-1]['run']}: {results[-1]['mean']:,.1f}", file=sys.stderr)
     if case_params:
         print(f"Flown with case parameters {case_params} in place of the runs' own.\n")
+    if design is not None:
+        source = f"the best design of {args.design_of}" if args.design_of is not None else args.design
+        print(f"Each policy flown on {source} in place of its run's own best design.\n")
     print(table(results))
     if args.json:
         folder = Path(args.json).parent
