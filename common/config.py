@@ -73,6 +73,12 @@ class RunConfig:
     limit (episodes the env terminates early, by a crash or a divergence, are short). Otherwise
     the evaluation is recorded as a postponed prune, nothing is dropped, and the prune waits for
     the next N_prune boundary. 0: the paper's schedule, which prunes whatever the policy does."""
+    prune_min_return: float | None = None
+    """Prune only once the policy earns something: a scheduled prune goes ahead only if some live
+    component's evaluation episodes return on average at least this much (in the case's return
+    units); otherwise it is postponed as under prune_min_length, and both rules must pass. A
+    long episode can still end in a crash: the return sees what the length does not. None: off
+    (the paper's schedule)."""
     final_phase: str = "sample"
     """What mode=gmm trains on once the last prune has left one component: "sample" designs from
     it as Algorithm 1 does, or "fix" its mean design (the design the run reports) and stop
@@ -129,6 +135,8 @@ class RunConfig:
         need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
         need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")
         need(0.0 <= self.prune_min_length <= 1.0, "prune_min_length", "must be in [0, 1]")
+        need(self.prune_min_return is None or math.isfinite(self.prune_min_return), "prune_min_return",
+             "must be a finite number (or left out: off)")
         need(self.round_timeout_s > 0, "round_timeout_s", "must be positive")
         need(self.peer_wait_s > 0, "peer_wait_s", "must be positive")
         if not isinstance(self.case_params, dict):
@@ -207,7 +215,8 @@ class RunConfig:
 # RunConfig fields that only the outer loop of modes gmm and uniform reads. A fixed-mode run
 # trains bit for bit the same whatever they are (tested), so a fixed run (a sweep's point) made
 # at one preset stands for one made at another that differs only in these.
-OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "eval_max_batches",
+OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "prune_min_return",
+                     "eval_max_batches",
                      "eval_z", "eval_margin", "final_phase", "design_lr", "design_steps_per_update", "outer_weights",
                      "init_std_fraction")
 
@@ -328,7 +337,7 @@ def to_toml(config: RunConfig) -> str:
     d = config.to_dict()
     ppo = d.pop("ppo")
     case_params = d.pop("case_params")
-    lines = [f"{k} = {toml_value(v)}" for k, v in d.items()]
+    lines = [f"{k} = {toml_value(v)}" for k, v in d.items() if v is not None]  # None: the default, left out
     lines += ["", "[case_params]"] + [f"{k} = {toml_value(v)}" for k, v in case_params.items()]
     lines += ["", "[ppo]"] + [f"{k} = {toml_value(v)}" for k, v in ppo.items() if v is not None]
     return "\n".join(lines) + "\n"

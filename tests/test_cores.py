@@ -537,3 +537,57 @@ def test_prune_evaluation_uses_common_random_numbers_and_ranks_by_them():
         assert records[c]["diff_sem"] == pytest.approx(0.0, abs=1e-9)
     # the next evaluation meets new episodes
     assert not set(core.start_evaluation(["w1"])["seeds"].tolist()) & set(seeds[0].tolist())
+
+
+def test_a_prune_waits_until_some_component_earns_the_return_asked_for():
+    """prune_min_return: a prune goes ahead only if some component's evaluation episodes return
+    on average at least the bar, whatever their lengths; with both rules set both must pass and
+    the record gives every reason."""
+    def evaluated(best_of_component_0, short=False, **rules):
+        core = gmm_core(eval_max_batches=3, **rules)
+        request = core.start_evaluation(["w"])
+        n = len(request["designs"])
+        returns = -100.0 - np.arange(n, dtype=np.float64)  # components 1-7: at most -104 on average
+        returns[:4] = best_of_component_0 + np.array([-3.0, -1.0, 1.0, 3.0])  # component 0: mean as given
+        core.add_eval_result({"request": request["request"], "worker": "w", "items": np.arange(n, dtype=np.int32),
+                              "returns": returns, "lengths": np.full(n, 64 if short else 256, np.int32)})
+        return core
+
+    ready = evaluated(-50.0, prune_min_return=-50.0)  # exactly the bar
+    assert ready.unready_reasons() == [] and len(ready.finish_prune_evaluation()) == 4
+    assert not ready.prune_postponed and ready.postponed_prunes == []
+    waiting = evaluated(-50.5, prune_min_return=-50.0)
+    assert waiting.unready_reasons() == ["the best component returned -50.5 on average, -50.0 needed"]
+    assert not waiting.more_evaluation_needed()  # no prune to resolve: one batch
+    assert waiting.finish_prune_evaluation() == [] and waiting.prune_postponed and waiting.mixture.n_live == 8
+    (record,) = waiting.postponed_prunes
+    assert record["best_return"] == -50.5 and record["needed_return"] == -50.0
+    assert record["reason"] == "the best component returned -50.5 on average, -50.0 needed"
+    assert record["eval_returns"]["0"] == -50.5
+    # long episodes that earn little wait; short ones that earn enough wait for the length rule
+    both = evaluated(-80.0, short=True, prune_min_return=-50.0, prune_min_length=0.5)
+    both.finish_prune_evaluation()
+    assert both.postponed_prunes[0]["reason"] == ("evaluation episodes lasted at most 25% of the limit on average, "
+                                                  "50% needed; the best component returned -80.0 on average, "
+                                                  "-50.0 needed")
+    short = evaluated(0.0, short=True, prune_min_return=-50.0, prune_min_length=0.5)
+    assert short.unready_reasons() == ["evaluation episodes lasted at most 25% of the limit on average, 50% needed"]
+    # off by default: the paper's schedule prunes whatever the returns
+    paper = evaluated(-1e6)
+    assert paper.config.prune_min_return is None and len(paper.finish_prune_evaluation()) == 4
+
+
+def test_prune_min_return_is_checked_and_written_only_when_set(tmp_path):
+    from coaegis.common.config import ConfigError, to_toml
+
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="prune_min_return: must be a finite number"):
+            build_config("glider", overrides={"prune_min_return": bad})
+    with pytest.raises(ConfigError, match="prune_min_return"):
+        build_config("glider", overrides={"prune_min_return": "high"})
+    off, on = build_config("glider"), build_config("glider", overrides={"prune_min_return": 0})
+    assert "prune_min_return" not in to_toml(off) and "prune_min_return = 0.0" in to_toml(on)
+    for config in (off, on):
+        path = tmp_path / "config.toml"
+        path.write_text(to_toml(config))
+        assert build_config("glider", file=path) == config

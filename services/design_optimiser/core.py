@@ -6,8 +6,9 @@ schedule: every N_inner policy versions an outer iteration ends; past the warm s
 updates the mixture on the episodes completed since the last update; every N_prune outer
 iterations (past the warm start, while more than one component lives) it evaluates every
 live component with N_eval fresh designs under the deterministic policy and prunes the
-worst fraction, unless (prune_min_length) the policy does not yet keep any component's
-designs alive for long, when the prune is recorded as postponed. Then it samples new designs for
+worst fraction, unless the policy is not yet ready for it (prune_min_length: it keeps no
+component's designs alive for long; prune_min_return: no component's episodes earn enough),
+when the prune is recorded as postponed. Then it samples new designs for
 every slot.
 
 Pure: the service shell feeds it episodes and evaluation results and asks the questions
@@ -211,7 +212,7 @@ class OptimiserCore:
         flown = len(self.eval_batches) + 1
         if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.config.eval_max_batches:
             return False
-        if not self.policy_keeps_designs_alive():
+        if self.unready_reasons():
             return False  # the prune will be postponed: more episodes would not change that
         returns = self._group_arrays("samples")
         n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
@@ -283,25 +284,43 @@ class OptimiserCore:
         lengths = self._group_arrays("samples", "lengths")
         return {c: float(n.mean() / self.case.episode_steps) for c, n in lengths.items()}
 
-    def policy_keeps_designs_alive(self) -> bool:
-        """prune_min_length: some component's designs are kept alive long enough for a prune.
-        Below it the policy ends every component's episodes early (crashes, divergences), and
-        the ranking says more about how soon a design fails than about how well it can be flown."""
-        return max(self.length_share().values()) >= self.config.prune_min_length
+    def unready_reasons(self, scores: dict[int, float] | None = None) -> list[str]:
+        """Why the policy is not yet ready for a prune, [] if it is (or no rule is set).
+        prune_min_length: below it the policy ends every component's episodes early (crashes,
+        divergences), and the ranking says more about how soon a design fails than about how well
+        it can be flown. prune_min_return: a long episode may still end in a crash; below it no
+        component's episodes earn what the user calls flying."""
+        reasons = []
+        best_length = max(self.length_share().values())
+        if best_length < self.config.prune_min_length:
+            reasons.append(f"evaluation episodes lasted at most {100 * best_length:.0f}% of the limit on average, "
+                           f"{100 * self.config.prune_min_length:.0f}% needed")
+        if self.config.prune_min_return is not None:
+            if scores is None:
+                scores = {c: float(r.mean()) for c, r in self._group_arrays("samples").items()}
+            best_return = max(scores.values())
+            if best_return < self.config.prune_min_return:
+                reasons.append(f"the best component returned {best_return:,.1f} on average, "
+                               f"{self.config.prune_min_return:,.1f} needed")
+        return reasons
 
     def finish_prune_evaluation(self) -> list[int]:
         """Rank the live components by evaluated mean return and prune the worst fraction, or
-        postpone the prune (prune nothing) while the policy keeps no component's designs alive."""
+        postpone the prune (prune nothing) while the policy is not ready (unready_reasons)."""
         arrays = self._group_arrays("samples")
         scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
         lived = {"length_share": {str(c): f for c, f in self.length_share().items()},
                  "survival": {str(c): f for c, f in self.survival().items()}}
-        self.prune_postponed = not self.policy_keeps_designs_alive()
+        reasons = self.unready_reasons(scores)
+        self.prune_postponed = bool(reasons)
         if self.prune_postponed:
             self.postponed_prunes.append({"step": self.step, "version": self.version, **lived,
                                           "best_length_share": max(lived["length_share"].values()),
                                           "needed": self.config.prune_min_length,
+                                          "best_return": max(scores.values()),
+                                          "needed_return": self.config.prune_min_return,
+                                          "reason": "; ".join(reasons),
                                           "eval_returns": {str(c): r for c, r in scores.items()}})
             self.evaluation, self.evaluating, self.eval_batches = None, False, []
             return []

@@ -133,10 +133,7 @@ class OptimiserService:
                     if not core.prune_postponed:
                         log.info("step %d: pruned components %s, %d live", req["step"], pruned, core.n_live())
                     else:
-                        log.info("step %d: prune postponed: no component's evaluation episodes lasted more than "
-                                 "%.0f%% of the episode limit on average, %.0f%% needed", req["step"],
-                                 100 * core.postponed_prunes[-1]["best_length_share"],
-                                 100 * core.config.prune_min_length)
+                        log.info("step %d: prune postponed: %s", req["step"], core.postponed_prunes[-1]["reason"])
             else:
                 core.step, core.version = req["step"], req["version"]
             allocation = core.new_allocation(req["version"])

@@ -71,8 +71,10 @@ def render(s: dict, width: int = 100) -> str:
                 "" if c["diff_sem"] is None else f" ± {c['diff_sem']:,.1f}")
             lines.append(f"    c{c['id']:<3} {c['mean']:,.1f}{sem}{diff}  {c['decision']}")
     for p in (s.get("postponed_prunes") or [])[-3:]:
-        lines.append(f"  step {p['step']:,} (v{p['version']}): prune postponed, evaluation episodes lasted at most "
-                     f"{p['best_length_share']:.0%} of the limit on average ({p['needed']:.0%} needed)")
+        # runs made before prune_min_return recorded no reason: their only rule was the length
+        reason = p.get("reason") or (f"evaluation episodes lasted at most {p['best_length_share']:.0%} of the limit "
+                                     f"on average, {p['needed']:.0%} needed")
+        lines.append(f"  step {p['step']:,} (v{p['version']}): prune postponed, {reason}")
     designs = s.get("designs") or []
     if designs:
         best = max(designs, key=lambda d: d["return"])

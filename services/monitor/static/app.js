@@ -215,12 +215,14 @@ function pruneTable(e) {
   return table;
 }
 
-/* A prune that waited for the policy (prune_min_length): nothing dropped. */
+/* A prune that waited for the policy (prune_min_length, prune_min_return): nothing dropped.
+   Runs made before prune_min_return recorded no reason: their only rule was the length. */
 function postponedEntry(p) {
   const li = document.createElement("li");
   li.className = "postponed";
-  li.textContent = `step ${fmt(p.step)} (v${p.version}): prune postponed · evaluation episodes lasted at most ` +
-    `${Math.round(100 * p.best_length_share)}% of the limit on average, ${Math.round(100 * p.needed)}% needed`;
+  const reason = p.reason || `evaluation episodes lasted at most ${Math.round(100 * p.best_length_share)}% ` +
+    `of the limit on average, ${Math.round(100 * p.needed)}% needed`;
+  li.textContent = `step ${fmt(p.step)} (v${p.version}): prune postponed · ${reason}`;
   return li;
 }
 
