@@ -245,7 +245,14 @@ def test_tui_render_shows_the_state():
                                           postponed_prunes=[{"step": 6144, "version": 3, "survival": {"0": 0.0},
                                                              "length_share": {"0": 0.25},
                                                              "best_length_share": 0.25, "needed": 0.5,
-                                                             "eval_returns": {"0": -50.0}}]))
+                                                             "eval_returns": {"0": -50.0}},
+                                                            {"step": 7168, "version": 4, "survival": {"0": 1.0},
+                                                             "length_share": {"0": 1.0},
+                                                             "best_length_share": 1.0, "needed": 0.0,
+                                                             "best_return": -996.0, "needed_return": 0.0,
+                                                             "reason": "the best component returned -996.0 on "
+                                                                       "average, 0.0 needed",
+                                                             "eval_returns": {"0": -996.0}}]))
     text = render(state.snapshot(), width=120)
     lines = text.splitlines()
     assert all(len(line) <= 120 for line in lines)
@@ -259,8 +266,10 @@ def test_tui_render_shows_the_state():
     assert "step 4,096 (v2): pruned [1] -> survivors [0, 2, 3]" in text
     assert "c2   -10.0 ± 1.5  best" in text and "c1   -30.2 ± 2.0  vs best -20.2 ± 0.5  pruned" in text
     assert "best at k=+0.25, c=-0.5" in text
-    assert ("step 6,144 (v3): prune postponed, evaluation episodes lasted at most 25% of the limit on average "
-            "(50% needed)") in text
+    # a record from before prune_min_return has no reason: its rule was the length
+    assert ("step 6,144 (v3): prune postponed, evaluation episodes lasted at most 25% of the limit on average, "
+            "50% needed") in text
+    assert "step 7,168 (v4): prune postponed, the best component returned -996.0 on average, 0.0 needed" in text
     narrow = render(state.snapshot(), width=40)
     assert max(len(line) for line in narrow.splitlines()) <= 40
     assert progress_bar(None, 4) == "[????]" and progress_bar(1.5, 4).startswith("[####]")
