@@ -284,14 +284,16 @@ class OptimiserCore:
         lengths = self._group_arrays("samples", "lengths")
         return {c: float(n.mean() / self.case.episode_steps) for c, n in lengths.items()}
 
-    def unready_reasons(self, scores: dict[int, float] | None = None) -> list[str]:
+    def unready_reasons(self, scores: dict[int, float] | None = None,
+                        shares: dict[int, float] | None = None) -> list[str]:
         """Why the policy is not yet ready for a prune, [] if it is (or no rule is set).
         prune_min_length: below it the policy ends every component's episodes early (crashes,
         divergences), and the ranking says more about how soon a design fails than about how well
         it can be flown. prune_min_return: a long episode may still end in a crash; below it no
-        component's episodes earn what the user calls flying."""
+        component's episodes earn what the user calls flying. scores, shares: each component's
+        mean evaluation return and length_share(), if already computed."""
         reasons = []
-        best_length = max(self.length_share().values())
+        best_length = max((self.length_share() if shares is None else shares).values())
         if best_length < self.config.prune_min_length:
             reasons.append(f"evaluation episodes lasted at most {100 * best_length:.0f}% of the limit on average, "
                            f"{100 * self.config.prune_min_length:.0f}% needed")
@@ -310,9 +312,10 @@ class OptimiserCore:
         arrays = self._group_arrays("samples")
         scores = {c: float(r.mean()) for c, r in arrays.items()}
         self.ranking = [{"component": c, "eval_return": r} for c, r in sorted(scores.items(), key=lambda kv: -kv[1])]
-        lived = {"length_share": {str(c): f for c, f in self.length_share().items()},
+        shares = self.length_share()
+        lived = {"length_share": {str(c): f for c, f in shares.items()},
                  "survival": {str(c): f for c, f in self.survival().items()}}
-        reasons = self.unready_reasons(scores)
+        reasons = self.unready_reasons(scores, shares)
         self.prune_postponed = bool(reasons)
         if self.prune_postponed:
             self.postponed_prunes.append({"step": self.step, "version": self.version, **lived,
