@@ -62,6 +62,12 @@ class RunConfig:
     """Adaptive prune evaluation: up to this many batches of n_eval episodes per component, added
     until every survivor is separated from every pruned component or equivalent to it (below);
     1: the paper's single batch of N_eval."""
+    eval_max_episodes: int = 0
+    """Adaptive evaluation: an episode budget per prune that raises the batch cap as components
+    are pruned. Another batch is also due while the evaluation, with it, would fly at most this
+    many episodes in all (live components x n_eval x batches), so the fewer components are left,
+    the more batches each gets (n_design x n_eval x eval_max_batches gives every prune the first
+    prune's cost). 0: off (eval_max_batches alone)."""
     eval_z: float = 2.0
     """Adaptive evaluation: half-width, in standard errors, of the paired interval of two components."""
     eval_margin: float = 0.1
@@ -125,6 +131,7 @@ class RunConfig:
                      "design_steps_per_update", "checkpoint_every", "eval_max_batches", "learner_threads"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.n_freeze >= 0, "n_freeze", "must be >= 0")
+        need(self.eval_max_episodes >= 0, "eval_max_episodes", "must be >= 0 (0: off)")
         need(self.episode_steps >= 0, "episode_steps", "must be >= 0 (0: the case's own limit)")
         need(self.total_steps % self.n_env == 0, "total_steps", f"must be a multiple of n_env={self.n_env}")
         need(0.0 <= self.prune_fraction < 1.0, "prune_fraction", "must be in [0, 1)")
@@ -216,7 +223,7 @@ class RunConfig:
 # trains bit for bit the same whatever they are (tested), so a fixed run (a sweep's point) made
 # at one preset stands for one made at another that differs only in these.
 OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "prune_min_return",
-                     "eval_max_batches",
+                     "eval_max_batches", "eval_max_episodes",
                      "eval_z", "eval_margin", "final_phase", "design_lr", "design_steps_per_update", "outer_weights",
                      "init_std_fraction")
 

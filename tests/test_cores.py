@@ -591,3 +591,32 @@ def test_prune_min_return_is_checked_and_written_only_when_set(tmp_path):
         path = tmp_path / "config.toml"
         path.write_text(to_toml(config))
         assert build_config("glider", file=path) == config
+
+
+def test_an_episode_budget_gives_fewer_components_more_batches():
+    """eval_max_episodes: while a prune stays unresolved it flies as many batches as the budget
+    pays for at its number of live components, never fewer than eval_max_batches."""
+    def never_resolved(designs, seeds):
+        # the k-th live component (items 4k..4k+3) returns -100 - 0.01 k +- 50, the sign
+        # alternating by episode and by k: components of unlike parity differ by +-100 per
+        # episode around a mean of 0.01 (never separated, never equivalent), so every prune
+        # (component 0 best, the highest k pruned) keeps an unresolved pair
+        k, j = np.divmod(np.arange(len(designs)), 4)
+        return -100.0 - 0.01 * k + 50.0 * (-1.0) ** (j + k)
+
+    def batches_per_prune(core):
+        flown = []
+        while core.mixture.n_live > 1:
+            live = core.mixture.n_live
+            event = evaluate_until_decided(core, never_resolved)
+            assert event["unresolved"] and all(len(c["returns"]) == event["batches"] * 4 for c in event["components"])
+            flown.append((live, event["batches"]))
+        return flown
+
+    # 64 episodes a prune: 8 x 4 x 2, 4 x 4 x 4, 2 x 4 x 8 (n_eval 4)
+    assert batches_per_prune(gmm_core(eval_max_batches=2, eval_max_episodes=64)) == [(8, 2), (4, 4), (2, 8)]
+    assert batches_per_prune(gmm_core(eval_max_batches=2)) == [(8, 2), (4, 2), (2, 2)]  # off: the cap alone
+    # a budget below the batch cap does not lower it
+    assert batches_per_prune(gmm_core(eval_max_batches=3, eval_max_episodes=40)) == [(8, 3), (4, 3), (2, 5)]
+    with pytest.raises(Exception, match="eval_max_episodes: must be >= 0"):
+        build_config("smd", overrides={"eval_max_episodes": -1})

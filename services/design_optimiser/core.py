@@ -206,17 +206,24 @@ class OptimiserCore:
         return request
 
     def more_evaluation_needed(self) -> bool:
-        """Adaptive prune evaluation (eval_max_batches > 1): another batch is due while some
-        survivor-to-be is neither separated from nor equivalent to a component the prune would drop."""
+        """Adaptive prune evaluation (eval_max_batches > 1 or eval_max_episodes): another batch is
+        due, within the cap, while some survivor-to-be is neither separated from nor equivalent to a
+        component the prune would drop."""
         ev = self.evaluation
         flown = len(self.eval_batches) + 1
-        if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.config.eval_max_batches:
+        if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.eval_batch_cap():
             return False
         if self.unready_reasons():
             return False  # the prune will be postponed: more episodes would not change that
         returns = self._group_arrays("samples")
         n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
         return bool(unresolved_pairs(returns, n_drop, self.config.eval_z, self._eval_margin(returns)))
+
+    def eval_batch_cap(self) -> int:
+        """The most batches this prune evaluation may fly: eval_max_batches, raised by the episode
+        budget eval_max_episodes to as many batches of n_eval per live component as it pays for."""
+        by_budget = self.config.eval_max_episodes // (self.mixture.n_live * self.config.n_eval)
+        return max(self.config.eval_max_batches, by_budget)
 
     def _eval_margin(self, returns: dict[int, np.ndarray]) -> float:
         pooled = np.concatenate(list(returns.values()))
