@@ -346,15 +346,28 @@ def _decode_allocation_request(m: dict) -> dict:
 _decode_finish_request = _decode_allocation_request
 
 
-def _decode_final_report(m: dict) -> dict:
-    best = _map(m, "best_design")
-    for k, v in best.items():
+def _design_map(obj: dict, field: str) -> dict:
+    """A design as {parameter name: finite number}."""
+    design = _map(obj, field)
+    for k, v in design.items():
         if not isinstance(k, str) or not isinstance(v, (int, float)) or isinstance(v, bool):
-            raise MessageError("bad_type", "best_design: expected parameter name -> number")
+            raise MessageError("bad_type", f"{field}: expected parameter name -> number")
         if not math.isfinite(v):
-            raise MessageError("non_finite", f"best_design: {k[:40]} = {v}")
-    return {"components": _list(m, "components"), "best_design": best,
-            "best_eval_return": _float(m, "best_eval_return"), "eval_steps": _int(m, "eval_steps")}
+            raise MessageError("non_finite", f"{field}: {k[:40]} = {v}")
+    return design
+
+
+def _decode_final_report(m: dict) -> dict:
+    report = {"components": _list(m, "components"), "best_design": _design_map(m, "best_design"),
+              "best_eval_return": _float(m, "best_eval_return"), "eval_steps": _int(m, "eval_steps")}
+    if "candidates" in m:  # the designs drawn for the final choice (final_candidates)
+        candidates = _list(m, "candidates", 10_000)
+        for c in candidates:
+            if not isinstance(c, dict):
+                raise MessageError("bad_type", "candidates: each must be a map")
+            _design_map(c, "design"), _int(c, "component"), _float(c, "eval_return")
+        report["candidates"] = candidates
+    return report
 
 
 def _decode_distribution(m: dict) -> dict:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from coaegis.common import messages
 from coaegis.common.cases import get_case
 from coaegis.common.config import build_config
 from coaegis.common.partition import assign_slots
@@ -620,3 +621,52 @@ def test_an_episode_budget_gives_fewer_components_more_batches():
     assert batches_per_prune(gmm_core(eval_max_batches=3, eval_max_episodes=40)) == [(8, 3), (4, 3), (2, 5)]
     with pytest.raises(Exception, match="eval_max_episodes: must be >= 0"):
         build_config("smd", overrides={"eval_max_episodes": -1})
+
+
+def final_evaluation(core, returns_of):
+    """The end-of-run evaluation driven as the optimiser service drives it; returns_of(groups)
+    gives every item's return from the request's (what, component, designs) groups."""
+    request = core.start_evaluation(["w"], final=True)
+    returns = returns_of(core.evaluation["groups"])
+    core.add_eval_result({"request": request["request"], "worker": "w",
+                          "items": np.arange(len(returns), dtype=np.int32), "returns": returns,
+                          "lengths": np.full(len(returns), 256, np.int32)})
+    return request, messages.decode("final_report", messages.encode("final_report", core.finish_final_evaluation()))
+
+
+def test_final_candidates_choose_among_designs_drawn_from_each_survivor():
+    """final_candidates: the final choice also scores that many designs drawn from each live
+    component, each on the n_eval episodes its mean meets, and the best of all is the run's."""
+    def by_design(groups):  # every design flown earns its synthetic return (closer to TARGET: more)
+        return np.concatenate([[synthetic_return(d) for d in designs] for _, _, designs in groups])
+
+    _, plain = final_evaluation(gmm_core(), by_design)
+    assert "candidates" not in plain  # off: the means alone, as before
+    core = gmm_core(final_candidates=6, init_std_fraction=0.3)
+    request, report = final_evaluation(core, by_design)
+    assert request["n_items"] == 8 * (4 + 4 + 6 * 4)  # samples, the mean and 6 candidates, 4 episodes each
+    drawn = report["candidates"]
+    assert len(drawn) == 6 * 8 and {c["component"] for c in drawn} == set(core.mixture.live_ids)
+    space = core.space
+    assert all(space.contains(space.from_mapping(c["design"])) for c in drawn)
+    means = [c["mean_eval_return"] for c in report["components"]]
+    best = max([*means, *(c["eval_return"] for c in drawn)])
+    assert best > max(means)  # 48 draws of std 0.3 span: one lands nearer the target than every mean
+    assert report["best_eval_return"] == best
+    assert synthetic_return(space.from_mapping(report["best_design"])) == pytest.approx(best)
+    # common random numbers: every group, candidates included, meets the same 4 episode seeds
+    per_group = request["seeds"].reshape(-1, 4)
+    assert (per_group == per_group[0]).all() and len(set(per_group[0].tolist())) == 4
+    # each candidate (and each mean) is one design flown 4 times: items 4..31 of each component's 32
+    blocks = request["designs"].reshape(8, 8, 4, 2)[:, 1:]
+    assert (blocks == blocks[:, :, :1]).all()
+
+    # a candidate that flies worse than its mean is not chosen: the best mean stands
+    def candidates_crash(groups):
+        return np.concatenate([np.full(len(d), -1e6) if what == "candidate" else [synthetic_return(x) for x in d]
+                               for what, _, d in groups])
+
+    _, report = final_evaluation(gmm_core(final_candidates=6, init_std_fraction=0.3), candidates_crash)
+    assert report["best_eval_return"] == max(c["mean_eval_return"] for c in report["components"])
+    with pytest.raises(Exception, match="final_candidates: must be >= 0"):
+        build_config("smd", overrides={"final_candidates": -1})

@@ -149,3 +149,66 @@ def test_evaluate_refuses_a_design_it_cannot_fly_before_flying_anything(short_ru
     result = evaluate(str(run_dir), "--design", "k=0,c=0", "--design-of", str(outside))
     assert result.returncode == 2 and "not allowed with argument" in result.stderr
     assert not out.exists()
+
+
+def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces(tmp_path):
+    """final_candidates: the run's final evaluation also flies designs drawn from each live
+    component; summary.json lists them, the best design is the best of the means and them, and
+    its score is what the final policy earns on the final evaluation's episodes."""
+    from tests.runs import run_short
+
+    run_dir = tmp_path / "candidates"
+    summary = run_short(run_dir, extra=("--set", "final_candidates=6"))
+    drawn = summary["final_candidates"]
+    live = summary["final_components"]
+    assert len(drawn) == 6 * len(live) and {c["component"] for c in drawn} == {c["id"] for c in live}
+    scores = [c["mean_eval_return"] for c in live] + [c["eval_return"] for c in drawn]
+    assert summary["best_eval_return"] == max(scores)
+    seeds = np.array([slot_seed(0, j, EVAL_STREAM, 2) for j in range(4)], np.uint64)  # after two prunes
+    from coaegis.services.report.evaluate import prepare
+
+    prepared = prepare(run_dir)
+    again = reevaluate(run_dir, seeds=seeds, prepared=prepared)
+    assert again["design"] == summary["best_design"]
+    np.testing.assert_allclose(again["mean"], summary["best_eval_return"], rtol=1e-4)
+
+
+def test_evaluate_choose_flies_the_design_the_policy_chooses_on_episodes_of_its_own(short_run, tmp_path):
+    """--choose K: each final component's mean and K draws from it are flown on selection
+    episodes; the best is then flown on the fresh episodes, as --design would fly it."""
+    run_dir, summary = short_run
+    chose, plain = tmp_path / "chose.json", tmp_path / "plain.json"
+    result = evaluate(str(run_dir), "--episodes", "4", "--json", str(chose), "--choose", "5", "--choose-episodes", "3")
+    assert result.returncode == 0, result.stderr
+    [row] = json.loads(chose.read_text())
+    choice = row["choice"]
+    assert len(choice["candidates"]) == 6 * len(summary["final_components"]) and choice["selection_episodes"] == 3
+    picked = choice["candidates"][choice["chosen"]]
+    assert picked["selection_return"] == max(c["selection_return"] for c in choice["candidates"])
+    assert row["design"] == picked["design"]
+    assert [c["source"] for c in choice["candidates"]].count("mean") == len(summary["final_components"])
+    # the selection episodes are not the fresh ones: flying the chosen design as --design gives
+    # the same fresh returns, and the selection return is another number
+    text = ",".join(f"{k}={v!r}" for k, v in picked["design"].items())
+    assert evaluate(str(run_dir), "--episodes", "4", "--json", str(plain), "--design", text).returncode == 0
+    [same] = json.loads(plain.read_text())
+    assert same["returns"] == row["returns"] and row["mean"] != picked["selection_return"]
+
+
+def test_evaluate_choose_refuses_runs_and_values_it_cannot_use(short_run, tmp_path):
+    import shutil
+
+    run_dir, _ = short_run
+    uniform = tmp_path / "uniform"
+    shutil.copytree(run_dir, uniform)
+    config = uniform / "config.toml"
+    config.write_text(config.read_text().replace('mode = "gmm"', 'mode = "uniform"'))
+    result = evaluate(str(run_dir), str(uniform), "--episodes", "4", "--choose", "3")
+    assert result.returncode == 2 and f"{uniform}: --choose needs a mode=gmm run (this one is mode=uniform" in result.stderr
+    assert "nothing was flown" in result.stderr
+    result = evaluate(str(run_dir), "--choose", "0")
+    assert result.returncode == 2 and "--choose: must be >= 1 (got 0)" in result.stderr
+    result = evaluate(str(run_dir), "--choose-episodes", "4")
+    assert result.returncode == 2 and "--choose-episodes: needs --choose" in result.stderr
+    result = evaluate(str(run_dir), "--choose", "3", "--design", "k=0,c=0")
+    assert result.returncode == 2 and "not allowed with argument" in result.stderr

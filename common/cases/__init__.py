@@ -370,6 +370,7 @@ ENV_STREAM = 0  # a slot's environment (rollout workers)
 NOISE_STREAM = 1  # a slot's action noise (rollout workers)
 EVAL_STREAM = 2  # the design optimiser's evaluation episodes
 REEVALUATION_STREAM = 3  # `coaegis evaluate`'s fresh episodes
+SELECTION_STREAM = 4  # `coaegis evaluate --choose`'s selection episodes (never the fresh ones)
 
 
 def slot_seed(run_seed: int, slot: int, stream: int, generation: int = 0) -> int:

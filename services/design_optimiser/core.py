@@ -173,8 +173,9 @@ class OptimiserCore:
 
     def start_evaluation(self, workers: list[str], final: bool = False) -> dict:
         """Build the evaluation request: N_eval fresh designs per live component (and, at the end,
-        each candidate's own mean design N_eval times), spread evenly over the live workers."""
-        n_eval = self.config.n_eval
+        each component's mean design and its final_candidates designs, each N_eval times), spread
+        evenly over the live workers."""
+        n_eval, n_candidates = self.config.n_eval, self.config.final_candidates
         groups: list[tuple[str, int, np.ndarray]] = []  # (what, component, designs)
         if self.mode == "gmm":
             for c in self.mixture.live_ids:
@@ -183,6 +184,9 @@ class OptimiserCore:
                 if final:
                     mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
                     groups.append(("mean", c, np.repeat(mean[None], n_eval, axis=0)))
+                    if n_candidates:  # drawn only when asked, so that a run without them keeps its draws
+                        _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
+                        groups += [("candidate", c, np.repeat(d[None], n_eval, axis=0)) for d in candidates]
         elif self.mode == "uniform":
             for c, d in enumerate(self.space.latin_hypercube(self.config.n_design, self.np_rng)):
                 groups.append(("mean", c, np.repeat(d[None], n_eval, axis=0)))
@@ -346,7 +350,8 @@ class OptimiserCore:
         return pruned
 
     def finish_final_evaluation(self) -> dict:
-        """The end-of-run report: live components with their evaluated returns and the best design."""
+        """The end-of-run report: live components with their evaluated returns, the designs drawn for
+        the final choice (final_candidates) with theirs, and the best design of all the candidates."""
         groups = self._group_returns()
         names = self.space.names
         components = []
@@ -359,6 +364,9 @@ class OptimiserCore:
                                    "eval_return": sample_r, "mean_eval_return": mean_r})
             candidates = [(dict(zip(names, self.space.clip(np.array(comps[c["id"]]["mean"])).tolist())),
                            c["mean_eval_return"]) for c in components]
+            drawn = [{"component": k, "design": dict(zip(names, d[0].tolist())), "eval_return": r}
+                     for w, k, d, r in groups if w == "candidate"]
+            candidates += [(c["design"], c["eval_return"]) for c in drawn]
         elif self.mode == "uniform":
             candidates = [(dict(zip(names, d[0].tolist())), r) for _, _, d, r in groups]
             centre = (self.space.lower + self.space.upper) / 2
@@ -375,6 +383,8 @@ class OptimiserCore:
         best_design, best_return = max(candidates, key=lambda c: c[1])
         self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return,
                              "eval_steps": self.eval_steps}
+        if self.mode == "gmm" and self.config.final_candidates:
+            self.final_report["candidates"] = drawn
         self.evaluation, self.evaluating, self.finished = None, False, True
         return self.final_report
 

@@ -260,6 +260,8 @@ class LearnerService:
                 "final_mean_return_100": float(sum(self.core.recent_returns) / max(len(self.core.recent_returns), 1)),
                 "final_components": report["components"], "best_design": report["best_design"],
                 "best_eval_return": report["best_eval_return"],
+                # final_candidates: the designs drawn for the final choice, each with its evaluation return
+                **({"final_candidates": report["candidates"]} if "candidates" in report else {}),
                 # the design optimiser's evaluation episodes, as a share of the training steps
                 "eval_steps": report["eval_steps"], "eval_share": report["eval_steps"] / max(self.core.step, 1),
                 "rejected_messages": self.bus.rejection_counts(),

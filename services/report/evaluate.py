@@ -10,7 +10,8 @@ across modes and seeds. `--case-param FIELD=VALUE` flies them under changed case
 e.g. runs trained with the ppf terminal penalty scored on the paper's reward. `--design` or
 `--design-of RUN_DIR` flies each run's policy on another design than its own (a named design,
 "name=value,..." or another run's best design): whether a policy flies a design well is then
-told apart from whether the design is good.
+told apart from whether the design is good. `--choose K` flies a gmm run's policy on the design
+it chooses among its final components' means and K draws from each (services/report/choose.py).
 """
 
 from __future__ import annotations
@@ -108,6 +109,17 @@ def prepare(run_dir: str | Path, case_params: dict | None = None, design: str | 
     return summary, config, case, policy, vector
 
 
+def check_choosable(run_dir: str | Path, summary: dict, config: RunConfig) -> None:
+    """--choose draws from a gmm run's final mixture; other modes have none to draw from."""
+    if config.mode != "gmm":
+        raise EvaluateError(f"{run_dir}: --choose needs a mode=gmm run (this one is mode={config.mode}; uniform "
+                            "already chooses among its N_design designs, fixed has one)")
+    components = summary.get("final_components")
+    if not isinstance(components, list) or not components or not all(
+            isinstance(c, dict) and {"id", "mean", "cov"} <= c.keys() for c in components):
+        raise EvaluateError(f"{run_dir}: summary.json has no final_components (id, mean, cov) to draw from")
+
+
 def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None,
                prepared: tuple | None = None) -> dict:
     """Fly the finished run's best design on `episodes` fresh episodes (or on the episodes of
@@ -203,9 +215,18 @@ def main(argv: list[str] | None = None) -> None:
                             "design of the case (e.g. the glider's feather)")
     other.add_argument("--design-of", metavar="OTHER_RUN",
                        help="fly each run's policy on the best design of this finished run instead of its own")
+    other.add_argument("--choose", type=int, metavar="K",
+                       help="mode=gmm runs: choose the design to fly again, among each final component's mean and "
+                            "K designs drawn from it, by the run's policy on selection episodes of their own")
+    p.add_argument("--choose-episodes", type=int, metavar="N",
+                   help="--choose: selection episodes per candidate (default: the run's n_eval)")
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
+    if args.choose is not None and args.choose < 1:
+        p.exit(2, f"error: --choose: must be >= 1 (got {args.choose})\n")
+    if args.choose_episodes is not None and (args.choose is None or args.choose_episodes < 1):
+        p.exit(2, "error: --choose-episodes: needs --choose and must be >= 1\n")
     from coaegis.services.cli import parse_set
 
     try:
@@ -225,6 +246,8 @@ def main(argv: list[str] | None = None) -> None:
     for run in args.runs:
         try:
             prepared.append(prepare(run, case_params, design))
+            if args.choose is not None:
+                check_choosable(run, prepared[-1][0], prepared[-1][1])
         except EvaluateError as exc:
             errors.append(str(exc))
     if errors:
@@ -232,13 +255,29 @@ def main(argv: list[str] | None = None) -> None:
                "directories cannot be evaluated; nothing was flown\n")
     results = []
     for run, ready in zip(args.runs, prepared):
+        choice = None
+        if args.choose is not None:
+            from coaegis.services.report.choose import choose_design
+
+            summary, config, case, policy, _ = ready
+            choice = choose_design(case, policy, summary["final_components"], args.choose,
+                                   args.choose_episodes or config.n_eval, config.seed)
+            ready = (summary, config, case, policy, choice.pop("design"))
+            picked = choice["candidates"][choice["chosen"]]
+            print(f"chose {_design_text(picked['design'])} ({picked['source']}) of {len(choice['candidates'])} "
+                  f"candidates: selection return {picked['selection_return']:,.1f}", file=sys.stderr)
         results.append(reevaluate(run, args.episodes, args.seed, prepared=ready))
+        if choice is not None:
+            results[-1]["choice"] = choice
         print(f"evaluated {results[-1]['run']}: {results[-1]['mean']:,.1f}", file=sys.stderr)
     if case_params:
         print(f"Flown with case parameters {case_params} in place of the runs' own.\n")
     if design is not None:
         source = f"the best design of {args.design_of}" if args.design_of is not None else args.design
         print(f"Each policy flown on {source} in place of its run's own best design.\n")
+    if args.choose is not None:
+        print(f"Each policy flown on the design it chose among its final components' means and {args.choose} "
+              f"designs drawn from each, on {args.choose_episodes or 'n_eval'} selection episodes per candidate.\n")
     print(table(results))
     if args.json:
         folder = Path(args.json).parent

@@ -1,0 +1,55 @@
+"""A finished gmm run's final choice made again among more designs: `coaegis evaluate --choose K`.
+
+A run's final choice scores each live component's mean design with the final policy (and, with
+`final_candidates`, designs drawn from each component). Here the same choice is made after the
+run, from what summary.json keeps of its final mixture: each final component's mean and K
+designs drawn from its Gaussian (clipped to the design space, as the run clips), each flown on
+the same selection episodes by the final policy. The selection episodes come from a seed stream
+of their own, so the fresh episodes that then score the chosen design never repeat them and the
+fresh score carries no winner's curse.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from coaegis.common.cases import SELECTION_STREAM, CaseSpec, slot_seed
+from coaegis.common.ppo import Policy
+
+
+def draw_candidates(case: CaseSpec, components: list[dict], k: int, rng: np.random.Generator
+                    ) -> list[tuple[str, int, np.ndarray]]:
+    """(source, component id, design) for each final component's clipped mean and its k draws."""
+    space = case.design_space
+    out = []
+    for c in components:
+        mean = space.from_mapping(c["mean"])
+        out.append(("mean", int(c["id"]), space.clip(mean)))
+        draws = rng.multivariate_normal(mean, np.asarray(c["cov"], np.float64), size=k)
+        out += [("candidate", int(c["id"]), d) for d in space.clip(draws)]
+    return out
+
+
+def selection_seeds(episodes: int, run_seed: int) -> np.ndarray:
+    return np.array([slot_seed(run_seed, j, SELECTION_STREAM) for j in range(episodes)], np.uint64)
+
+
+def choose_design(case: CaseSpec, policy: Policy, components: list[dict], k: int, episodes: int,
+                  run_seed: int) -> dict:
+    """Fly every candidate (draw_candidates) on the same `episodes` selection episodes and keep
+    the best by mean return (a mean wins a tie). Returns the chosen design as a vector and every
+    candidate with its selection return."""
+    from coaegis.services.rollout_worker.core import evaluate_designs
+
+    rng = np.random.default_rng(np.random.SeedSequence([run_seed, SELECTION_STREAM]))
+    candidates = draw_candidates(case, components, k, rng)
+    seeds = selection_seeds(episodes, run_seed)
+    designs = np.repeat(np.array([d for _, _, d in candidates]), episodes, axis=0)
+    returns, _ = evaluate_designs(case, policy, designs, np.tile(seeds, len(candidates)))
+    scores = returns.reshape(len(candidates), episodes).mean(axis=1)
+    best = int(np.argmax(scores))  # the first of equals: every mean precedes its draws
+    names = case.design_space.names
+    return {"design": candidates[best][2],
+            "candidates": [{"source": s, "component": c, "design": dict(zip(names, map(float, d))),
+                            "selection_return": float(r)} for (s, c, d), r in zip(candidates, scores)],
+            "chosen": best, "per_component": k, "selection_episodes": episodes}
