@@ -217,9 +217,9 @@ class OptimiserCore:
         flown = len(self.eval_batches) + 1
         if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.eval_batch_cap():
             return False
-        if self.unready_reasons():
-            return False  # the prune will be postponed: more episodes would not change that
         returns = self._group_arrays("samples")
+        if self.unready_reasons({c: float(r.mean()) for c, r in returns.items()}):
+            return False  # the prune will be postponed: more episodes would not change that
         n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
         return bool(unresolved_pairs(returns, n_drop, self.config.eval_z, self._eval_margin(returns)))
 
