@@ -91,6 +91,10 @@ class RunConfig:
     meet) by the final policy; the best of them all is the run's best design. It matches the
     choice to the policy, as mode=uniform's best-of-N_design LHS designs is, at n_eval episodes
     per candidate. 0: the means alone (Algorithm 1)."""
+    final_episodes: int = 0
+    """Episodes per candidate of the final choice: each mean and final_candidates design (gmm),
+    each of the N_design LHS designs (uniform), the one design (fixed); more episodes, a less
+    noisy choice. 0: n_eval."""
     final_phase: str = "sample"
     """What mode=gmm trains on once the last prune has left one component: "sample" designs from
     it as Algorithm 1 does, or "fix" its mean design (the design the run reports) and stop
@@ -139,6 +143,7 @@ class RunConfig:
         need(self.n_freeze >= 0, "n_freeze", "must be >= 0")
         need(self.eval_max_episodes >= 0, "eval_max_episodes", "must be >= 0 (0: off)")
         need(self.final_candidates >= 0, "final_candidates", "must be >= 0 (0: the means alone)")
+        need(self.final_episodes >= 0, "final_episodes", "must be >= 0 (0: n_eval)")
         need(self.episode_steps >= 0, "episode_steps", "must be >= 0 (0: the case's own limit)")
         need(self.total_steps % self.n_env == 0, "total_steps", f"must be a multiple of n_env={self.n_env}")
         need(0.0 <= self.prune_fraction < 1.0, "prune_fraction", "must be in [0, 1)")
@@ -231,7 +236,8 @@ class RunConfig:
 # at one preset stands for one made at another that differs only in these.
 OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "prune_min_return",
                      "eval_max_batches", "eval_max_episodes", "eval_z", "eval_margin", "final_candidates",
-                     "final_phase", "design_lr", "design_steps_per_update", "outer_weights", "init_std_fraction")
+                     "final_episodes", "final_phase", "design_lr", "design_steps_per_update", "outer_weights",
+                     "init_std_fraction")
 
 
 def _type_name(tp: Any) -> str:

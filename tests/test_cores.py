@@ -670,3 +670,27 @@ def test_final_candidates_choose_among_designs_drawn_from_each_survivor():
     assert report["best_eval_return"] == max(c["mean_eval_return"] for c in report["components"])
     with pytest.raises(Exception, match="final_candidates: must be >= 0"):
         build_config("smd", overrides={"final_candidates": -1})
+
+
+def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared_seeds():
+    """final_episodes: each candidate of the final choice (gmm's means and draws, uniform's LHS
+    designs, fixed's design) is flown on that many episodes, the j-th on the same seed for all,
+    and the choice goes to the best mean return over them; the prune evaluation keeps n_eval."""
+    core = gmm_core(final_candidates=3, final_episodes=10)
+    request, report = final_evaluation(core, lambda groups: np.concatenate(
+        [[synthetic_return(x) for x in d] for _, _, d in groups]))
+    assert request["n_items"] == 8 * (4 + 10 + 3 * 10)
+    per_component = np.split(request["seeds"], 8)
+    for seeds in per_component:
+        samples, rest = seeds[:4], seeds[4:].reshape(4, 10)
+        assert (rest == rest[0]).all() and (samples == rest[0, :4]).all()
+    assert len(report["candidates"]) == 3 * 8
+    for mode, overrides, n in (("uniform", {}, 8 * 10), ("fixed", {"design": "k=0.5,c=0"}, 10)):
+        config = build_config("smd", overrides={"mode": mode, "n_eval": 4, "final_episodes": 10, **overrides})
+        other = OptimiserCore(config, get_case("smd"))
+        other.new_allocation(0)
+        request, _ = final_evaluation(other, lambda groups: np.concatenate(
+            [[synthetic_return(x) for x in d] for _, _, d in groups]))
+        assert request["n_items"] == n and len(set(request["seeds"].tolist())) == 10
+    with pytest.raises(Exception, match="final_episodes: must be >= 0"):
+        build_config("smd", overrides={"final_episodes": -2})

@@ -195,17 +195,45 @@ def test_evaluate_choose_flies_the_design_the_policy_chooses_on_episodes_of_its_
     assert same["returns"] == row["returns"] and row["mean"] != picked["selection_return"]
 
 
-def test_evaluate_choose_refuses_runs_and_values_it_cannot_use(short_run, tmp_path):
+def test_evaluate_choose_draws_a_uniform_runs_candidates_from_the_whole_space(short_run, tmp_path):
+    """A uniform run's policy trained on the whole space: its candidates are its own best design
+    and K Latin-hypercube designs, one in each of K strata of every parameter."""
     import shutil
 
-    run_dir, _ = short_run
+    run_dir, summary = short_run
     uniform = tmp_path / "uniform"
     shutil.copytree(run_dir, uniform)
     config = uniform / "config.toml"
     config.write_text(config.read_text().replace('mode = "gmm"', 'mode = "uniform"'))
-    result = evaluate(str(run_dir), str(uniform), "--episodes", "4", "--choose", "3")
-    assert result.returncode == 2 and f"{uniform}: --choose needs a mode=gmm run (this one is mode=uniform" in result.stderr
+    out = tmp_path / "uniform.json"
+    result = evaluate(str(uniform), "--episodes", "4", "--json", str(out), "--choose", "5", "--choose-episodes", "2")
+    assert result.returncode == 0, result.stderr
+    [row] = json.loads(out.read_text())
+    own, *drawn = row["choice"]["candidates"]
+    assert own["source"] == "own" and own["design"] == summary["best_design"] and len(drawn) == 5
+    for name, lo, hi in (("k", -1.0, 1.0), ("c", -1.0, 1.0)):  # the smd space
+        strata = sorted(int((c["design"][name] - lo) / (hi - lo) * 5) for c in drawn)
+        assert strata == [0, 1, 2, 3, 4]
+
+
+def test_evaluate_choose_refuses_runs_and_values_it_cannot_use(short_run, tmp_path):
+    import shutil
+
+    run_dir, _ = short_run
+    fixed = tmp_path / "fixed"
+    shutil.copytree(run_dir, fixed)
+    config = fixed / "config.toml"
+    config.write_text(config.read_text().replace('mode = "gmm"', 'mode = "fixed"').replace('design = ""',
+                                                                                        'design = "k=0.5,c=0"'))
+    result = evaluate(str(run_dir), str(fixed), "--episodes", "4", "--choose", "3")
+    assert result.returncode == 2 and f"{fixed}: --choose needs a mode=gmm or mode=uniform run" in result.stderr
     assert "nothing was flown" in result.stderr
+    no_mixture = tmp_path / "no_mixture"
+    shutil.copytree(run_dir, no_mixture)
+    summary = json.loads((no_mixture / "summary.json").read_text())
+    (no_mixture / "summary.json").write_text(json.dumps({**summary, "final_components": []}))
+    result = evaluate(str(no_mixture), "--episodes", "4", "--choose", "3")
+    assert result.returncode == 2 and "summary.json has no final_components (id, mean, cov)" in result.stderr
     result = evaluate(str(run_dir), "--choose", "0")
     assert result.returncode == 2 and "--choose: must be >= 1 (got 0)" in result.stderr
     result = evaluate(str(run_dir), "--choose-episodes", "4")

@@ -173,9 +173,10 @@ class OptimiserCore:
 
     def start_evaluation(self, workers: list[str], final: bool = False) -> dict:
         """Build the evaluation request: N_eval fresh designs per live component (and, at the end,
-        each component's mean design and its final_candidates designs, each N_eval times), spread
-        evenly over the live workers."""
+        each component's mean design and its final_candidates designs, each on final_episodes
+        episodes), spread evenly over the live workers."""
         n_eval, n_candidates = self.config.n_eval, self.config.final_candidates
+        n_final = self.config.final_episodes or n_eval  # episodes per candidate of the final choice
         groups: list[tuple[str, int, np.ndarray]] = []  # (what, component, designs)
         if self.mode == "gmm":
             for c in self.mixture.live_ids:
@@ -183,22 +184,22 @@ class OptimiserCore:
                 groups.append(("samples", c, designs))
                 if final:
                     mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
-                    groups.append(("mean", c, np.repeat(mean[None], n_eval, axis=0)))
+                    groups.append(("mean", c, np.repeat(mean[None], n_final, axis=0)))
                     if n_candidates:  # drawn only when asked, so that a run without them keeps its draws
                         _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
-                        groups += [("candidate", c, np.repeat(d[None], n_eval, axis=0)) for d in candidates]
+                        groups += [("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in candidates]
         elif self.mode == "uniform":
             for c, d in enumerate(self.space.latin_hypercube(self.config.n_design, self.np_rng)):
-                groups.append(("mean", c, np.repeat(d[None], n_eval, axis=0)))
+                groups.append(("mean", c, np.repeat(d[None], n_final, axis=0)))
         else:
-            groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_eval, axis=0)))
+            groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_final, axis=0)))
         self.eval_batches = []
         return self._request(groups, workers, final)
 
     def _request(self, groups: list[tuple[str, int, np.ndarray]], workers: list[str], final: bool) -> dict:
-        n_eval = self.config.n_eval
         designs = np.concatenate([g[2] for g in groups])
-        seeds = np.concatenate([self._eval_seeds(n_eval) for _ in groups])
+        # the j-th episode of every group meets the same seed (common random numbers)
+        seeds = np.concatenate([self._eval_seeds(len(g[2])) for g in groups])
         self.eval_count += 1
         request = {"request": self.eval_count, "version": self.version, "incarnation": self.incarnation,
                    "n_items": len(designs),

@@ -1,12 +1,14 @@
-"""A finished gmm run's final choice made again among more designs: `coaegis evaluate --choose K`.
+"""A finished run's final choice made again among more designs: `coaegis evaluate --choose K`.
 
-A run's final choice scores each live component's mean design with the final policy (and, with
-`final_candidates`, designs drawn from each component). Here the same choice is made after the
-run, from what summary.json keeps of its final mixture: each final component's mean and K
-designs drawn from its Gaussian (clipped to the design space, as the run clips), each flown on
-the same selection episodes by the final policy. The selection episodes come from a seed stream
-of their own, so the fresh episodes that then score the chosen design never repeat them and the
-fresh score carries no winner's curse.
+A gmm run's final choice scores each live component's mean design with the final policy (and,
+with `final_candidates`, designs drawn from each component); a uniform run's scores N_design
+Latin-hypercube designs of the whole space. Here the same kind of choice is made after the run,
+from the distribution the policy was trained on: for gmm, what summary.json keeps of the final
+mixture (each final component's mean and K designs drawn from its Gaussian, clipped to the
+design space as the run clips); for uniform, the run's own best design and K Latin-hypercube
+designs. Each candidate is flown on the same selection episodes by the final policy. The
+selection episodes come from a seed stream of their own, so the fresh episodes that then score
+the chosen design never repeat them and the fresh score carries no winner's curse.
 """
 
 from __future__ import annotations
@@ -17,12 +19,16 @@ from coaegis.common.cases import SELECTION_STREAM, CaseSpec, slot_seed
 from coaegis.common.ppo import Policy
 
 
-def draw_candidates(case: CaseSpec, components: list[dict], k: int, rng: np.random.Generator
+def draw_candidates(case: CaseSpec, summary: dict, mode: str, k: int, rng: np.random.Generator
                     ) -> list[tuple[str, int, np.ndarray]]:
-    """(source, component id, design) for each final component's clipped mean and its k draws."""
+    """(source, component id, design): gmm, each final component's clipped mean and its k draws;
+    uniform, the run's best design and k Latin-hypercube designs (component -1, the whole space)."""
     space = case.design_space
+    if mode == "uniform":
+        return [("own", -1, space.from_mapping(summary["best_design"])),
+                *(("candidate", -1, d) for d in space.latin_hypercube(k, rng))]
     out = []
-    for c in components:
+    for c in summary["final_components"]:
         mean = space.from_mapping(c["mean"])
         out.append(("mean", int(c["id"]), space.clip(mean)))
         draws = rng.multivariate_normal(mean, np.asarray(c["cov"], np.float64), size=k)
@@ -34,20 +40,20 @@ def selection_seeds(episodes: int, run_seed: int) -> np.ndarray:
     return np.array([slot_seed(run_seed, j, SELECTION_STREAM) for j in range(episodes)], np.uint64)
 
 
-def choose_design(case: CaseSpec, policy: Policy, components: list[dict], k: int, episodes: int,
+def choose_design(case: CaseSpec, policy: Policy, summary: dict, mode: str, k: int, episodes: int,
                   run_seed: int) -> dict:
     """Fly every candidate (draw_candidates) on the same `episodes` selection episodes and keep
-    the best by mean return (a mean wins a tie). Returns the chosen design as a vector and every
-    candidate with its selection return."""
+    the best by mean return (the run's own candidates win a tie: they come first). Returns the
+    chosen design as a vector and every candidate with its selection return."""
     from coaegis.services.rollout_worker.core import evaluate_designs
 
     rng = np.random.default_rng(np.random.SeedSequence([run_seed, SELECTION_STREAM]))
-    candidates = draw_candidates(case, components, k, rng)
+    candidates = draw_candidates(case, summary, mode, k, rng)
     seeds = selection_seeds(episodes, run_seed)
     designs = np.repeat(np.array([d for _, _, d in candidates]), episodes, axis=0)
     returns, _ = evaluate_designs(case, policy, designs, np.tile(seeds, len(candidates)))
     scores = returns.reshape(len(candidates), episodes).mean(axis=1)
-    best = int(np.argmax(scores))  # the first of equals: every mean precedes its draws
+    best = int(np.argmax(scores))  # the first of equals
     names = case.design_space.names
     return {"design": candidates[best][2],
             "candidates": [{"source": s, "component": c, "design": dict(zip(names, map(float, d))),

@@ -10,8 +10,8 @@ across modes and seeds. `--case-param FIELD=VALUE` flies them under changed case
 e.g. runs trained with the ppf terminal penalty scored on the paper's reward. `--design` or
 `--design-of RUN_DIR` flies each run's policy on another design than its own (a named design,
 "name=value,..." or another run's best design): whether a policy flies a design well is then
-told apart from whether the design is good. `--choose K` flies a gmm run's policy on the design
-it chooses among its final components' means and K draws from each (services/report/choose.py).
+told apart from whether the design is good. `--choose K` flies a run's policy on the design it
+chooses among its own and K more from the distribution it trained on (services/report/choose.py).
 """
 
 from __future__ import annotations
@@ -110,10 +110,13 @@ def prepare(run_dir: str | Path, case_params: dict | None = None, design: str | 
 
 
 def check_choosable(run_dir: str | Path, summary: dict, config: RunConfig) -> None:
-    """--choose draws from a gmm run's final mixture; other modes have none to draw from."""
-    if config.mode != "gmm":
-        raise EvaluateError(f"{run_dir}: --choose needs a mode=gmm run (this one is mode={config.mode}; uniform "
-                            "already chooses among its N_design designs, fixed has one)")
+    """--choose draws from a gmm run's final mixture or a uniform run's whole space; a fixed run
+    trained on one design and has nothing to choose among."""
+    if config.mode == "fixed":
+        raise EvaluateError(f"{run_dir}: --choose needs a mode=gmm or mode=uniform run (a fixed run trained on "
+                            "its one design)")
+    if config.mode == "uniform":
+        return
     components = summary.get("final_components")
     if not isinstance(components, list) or not components or not all(
             isinstance(c, dict) and {"id", "mean", "cov"} <= c.keys() for c in components):
@@ -216,8 +219,9 @@ def main(argv: list[str] | None = None) -> None:
     other.add_argument("--design-of", metavar="OTHER_RUN",
                        help="fly each run's policy on the best design of this finished run instead of its own")
     other.add_argument("--choose", type=int, metavar="K",
-                       help="mode=gmm runs: choose the design to fly again, among each final component's mean and "
-                            "K designs drawn from it, by the run's policy on selection episodes of their own")
+                       help="choose the design to fly again by the run's policy, on selection episodes of their own, "
+                            "among each final component's mean and K designs drawn from it (gmm) or the run's best "
+                            "and K Latin-hypercube designs (uniform)")
     p.add_argument("--choose-episodes", type=int, metavar="N",
                    help="--choose: selection episodes per candidate (default: the run's n_eval)")
     args = p.parse_args(argv)
@@ -260,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
             from coaegis.services.report.choose import choose_design
 
             summary, config, case, policy, _ = ready
-            choice = choose_design(case, policy, summary["final_components"], args.choose,
+            choice = choose_design(case, policy, summary, config.mode, args.choose,
                                    args.choose_episodes or config.n_eval, config.seed)
             ready = (summary, config, case, policy, choice.pop("design"))
             picked = choice["candidates"][choice["chosen"]]
@@ -276,8 +280,9 @@ def main(argv: list[str] | None = None) -> None:
         source = f"the best design of {args.design_of}" if args.design_of is not None else args.design
         print(f"Each policy flown on {source} in place of its run's own best design.\n")
     if args.choose is not None:
-        print(f"Each policy flown on the design it chose among its final components' means and {args.choose} "
-              f"designs drawn from each, on {args.choose_episodes or 'n_eval'} selection episodes per candidate.\n")
+        print(f"Each policy flown on the design it chose among its own and {args.choose} more drawn from the "
+              f"distribution it trained on, on {args.choose_episodes or 'n_eval'} selection episodes per "
+              "candidate.\n")
     print(table(results))
     if args.json:
         folder = Path(args.json).parent
