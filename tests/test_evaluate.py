@@ -153,18 +153,19 @@ def test_evaluate_refuses_a_design_it_cannot_fly_before_flying_anything(short_ru
 
 def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces(tmp_path):
     """final_candidates: the run's final evaluation also flies designs drawn from each live
-    component; summary.json lists them, the best design is the best of the means and them, and
-    its score is what the final policy earns on the final evaluation's episodes."""
+    component (final_episodes: each on 6 episodes); summary.json lists them, the best design is
+    the best of the means and them, and its score is what the final policy earns on the final
+    evaluation's 6 episodes."""
     from tests.runs import run_short
 
     run_dir = tmp_path / "candidates"
-    summary = run_short(run_dir, extra=("--set", "final_candidates=6"))
+    summary = run_short(run_dir, extra=("--set", "final_candidates=6", "--set", "final_episodes=6"))
     drawn = summary["final_candidates"]
     live = summary["final_components"]
     assert len(drawn) == 6 * len(live) and {c["component"] for c in drawn} == {c["id"] for c in live}
     scores = [c["mean_eval_return"] for c in live] + [c["eval_return"] for c in drawn]
     assert summary["best_eval_return"] == max(scores)
-    seeds = np.array([slot_seed(0, j, EVAL_STREAM, 2) for j in range(4)], np.uint64)  # after two prunes
+    seeds = np.array([slot_seed(0, j, EVAL_STREAM, 2) for j in range(6)], np.uint64)  # after two prunes
     from coaegis.services.report.evaluate import prepare
 
     prepared = prepare(run_dir)
