@@ -87,10 +87,10 @@ class RunConfig:
     (the paper's schedule)."""
     final_candidates: int = 0
     """mode=gmm's final choice: besides each live component's mean design, this many designs
-    drawn from each live component, each flown on n_eval episodes (the episode seeds the means
-    meet) by the final policy; the best of them all is the run's best design. It matches the
-    choice to the policy, as mode=uniform's best-of-N_design LHS designs is, at n_eval episodes
-    per candidate. 0: the means alone (Algorithm 1)."""
+    drawn from each live component, each flown by the final policy on final_episodes episodes
+    (the episode seeds the means meet); the best of them all is the run's best design. It
+    matches the choice to the policy, as mode=uniform's best-of-N_design LHS designs is.
+    0: the means alone (Algorithm 1)."""
     final_episodes: int = 0
     """Episodes per candidate of the final choice: each mean and final_candidates design (gmm),
     each of the N_design LHS designs (uniform), the one design (fixed); more episodes, a less

@@ -43,8 +43,9 @@ def selection_seeds(episodes: int, run_seed: int) -> np.ndarray:
 def choose_design(case: CaseSpec, policy: Policy, summary: dict, mode: str, k: int, episodes: int,
                   run_seed: int) -> dict:
     """Fly every candidate (draw_candidates) on the same `episodes` selection episodes and keep
-    the best by mean return (the run's own candidates win a tie: they come first). Returns the
-    chosen design as a vector and every candidate with its selection return."""
+    the best by mean return (a tie goes to the earlier candidate: a component's mean, or the
+    uniform run's own best, precedes its draws). Returns the chosen design as a vector and every
+    candidate with its selection return."""
     from coaegis.services.rollout_worker.core import evaluate_designs
 
     rng = np.random.default_rng(np.random.SeedSequence([run_seed, SELECTION_STREAM]))
