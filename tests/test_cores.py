@@ -623,6 +623,11 @@ def test_an_episode_budget_gives_fewer_components_more_batches():
         build_config("smd", overrides={"eval_max_episodes": -1})
 
 
+def by_design(groups):
+    """Every design flown earns its synthetic return (closer to TARGET: more)."""
+    return np.concatenate([[synthetic_return(d) for d in designs] for _, _, designs in groups])
+
+
 def final_evaluation(core, returns_of):
     """The end-of-run evaluation driven as the optimiser service drives it; returns_of(groups)
     gives every item's return from the request's (what, component, designs) groups."""
@@ -637,9 +642,6 @@ def final_evaluation(core, returns_of):
 def test_final_candidates_choose_among_designs_drawn_from_each_survivor():
     """final_candidates: the final choice also scores that many designs drawn from each live
     component, each on the n_eval episodes its mean meets, and the best of all is the run's."""
-    def by_design(groups):  # every design flown earns its synthetic return (closer to TARGET: more)
-        return np.concatenate([[synthetic_return(d) for d in designs] for _, _, designs in groups])
-
     _, plain = final_evaluation(gmm_core(), by_design)
     assert "candidates" not in plain  # off: the means alone, as before
     core = gmm_core(final_candidates=6, init_std_fraction=0.3)
@@ -677,8 +679,7 @@ def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared
     designs, fixed's design) is flown on that many episodes, the j-th on the same seed for all,
     and the choice goes to the best mean return over them; the prune evaluation keeps n_eval."""
     core = gmm_core(final_candidates=3, final_episodes=10)
-    request, report = final_evaluation(core, lambda groups: np.concatenate(
-        [[synthetic_return(x) for x in d] for _, _, d in groups]))
+    request, report = final_evaluation(core, by_design)
     assert request["n_items"] == 8 * (4 + 10 + 3 * 10)
     per_component = np.split(request["seeds"], 8)
     for seeds in per_component:
@@ -689,8 +690,7 @@ def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared
         config = build_config("smd", overrides={"mode": mode, "n_eval": 4, "final_episodes": 10, **overrides})
         other = OptimiserCore(config, get_case("smd"))
         other.new_allocation(0)
-        request, _ = final_evaluation(other, lambda groups: np.concatenate(
-            [[synthetic_return(x) for x in d] for _, _, d in groups]))
+        request, _ = final_evaluation(other, by_design)
         assert request["n_items"] == n and len(set(request["seeds"].tolist())) == 10
     with pytest.raises(Exception, match="final_episodes: must be >= 0"):
         build_config("smd", overrides={"final_episodes": -2})

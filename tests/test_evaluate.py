@@ -1,6 +1,7 @@
 """`coaegis evaluate`: a finished run's final design flown by its final policy on fresh episodes."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -8,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
-from coaegis.services.report.evaluate import episode_seeds, reevaluate
+from coaegis.services.report.evaluate import episode_seeds, prepare, reevaluate
+from runs import run_short
 
 
 def evaluate(*args):
@@ -156,8 +158,6 @@ def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces
     component (final_episodes: each on 6 episodes); summary.json lists them, the best design is
     the best of the means and them, and its score is what the final policy earns on the final
     evaluation's 6 episodes."""
-    from tests.runs import run_short
-
     run_dir = tmp_path / "candidates"
     summary = run_short(run_dir, extra=("--set", "final_candidates=6", "--set", "final_episodes=6"))
     drawn = summary["final_candidates"]
@@ -166,10 +166,7 @@ def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces
     scores = [c["mean_eval_return"] for c in live] + [c["eval_return"] for c in drawn]
     assert summary["best_eval_return"] == max(scores)
     seeds = np.array([slot_seed(0, j, EVAL_STREAM, 2) for j in range(6)], np.uint64)  # after two prunes
-    from coaegis.services.report.evaluate import prepare
-
-    prepared = prepare(run_dir)
-    again = reevaluate(run_dir, seeds=seeds, prepared=prepared)
+    again = reevaluate(run_dir, seeds=seeds, prepared=prepare(run_dir))
     assert again["design"] == summary["best_design"]
     np.testing.assert_allclose(again["mean"], summary["best_eval_return"], rtol=1e-4)
 
@@ -199,8 +196,6 @@ def test_evaluate_choose_flies_the_design_the_policy_chooses_on_episodes_of_its_
 def test_evaluate_choose_draws_a_uniform_runs_candidates_from_the_whole_space(short_run, tmp_path):
     """A uniform run's policy trained on the whole space: its candidates are its own best design
     and K Latin-hypercube designs, one in each of K strata of every parameter."""
-    import shutil
-
     run_dir, summary = short_run
     uniform = tmp_path / "uniform"
     shutil.copytree(run_dir, uniform)
@@ -218,8 +213,6 @@ def test_evaluate_choose_draws_a_uniform_runs_candidates_from_the_whole_space(sh
 
 
 def test_evaluate_choose_refuses_runs_and_values_it_cannot_use(short_run, tmp_path):
-    import shutil
-
     run_dir, _ = short_run
     fixed = tmp_path / "fixed"
     shutil.copytree(run_dir, fixed)
