@@ -16,6 +16,7 @@ SERVICES = {
     "monitor": ("coaegis.services.monitor.cli", "watch a run's design distribution live (web dashboard or terminal)"),
     "report": ("coaegis.services.report.cli", "write paper-style figures of finished runs"),
     "evaluate": ("coaegis.services.report.evaluate", "fly finished runs' final designs on fresh episodes (fair comparison)"),
+    "compare": ("coaegis.services.report.compare", "where two runs of one case part and what each decided (replicates?)"),
     "study": ("coaegis.services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
     "sweep": ("coaegis.services.sweep.cli", "train a fixed design at every grid point: the design space's ground truth"),
     "analyse": ("coaegis.services.analysis_cli", "a design's physics (ppf: critical speeds; glider: glide, roll, wing modes)"),

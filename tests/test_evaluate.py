@@ -10,7 +10,6 @@ import numpy as np
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
 from coaegis.services.report.evaluate import episode_seeds, prepare, reevaluate
-from runs import run_short
 
 
 def evaluate(*args):
@@ -153,13 +152,12 @@ def test_evaluate_refuses_a_design_it_cannot_fly_before_flying_anything(short_ru
     assert not out.exists()
 
 
-def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces(tmp_path):
+def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces(final_choice_run):
     """final_candidates: the run's final evaluation also flies designs drawn from each live
     component (final_episodes: each on 6 episodes); summary.json lists them, the best design is
     the best of the means and them, and its score is what the final policy earns on the final
     evaluation's 6 episodes."""
-    run_dir = tmp_path / "candidates"
-    summary = run_short(run_dir, extra=("--set", "final_candidates=6", "--set", "final_episodes=6"))
+    run_dir, summary = final_choice_run
     drawn = summary["final_candidates"]
     live = summary["final_components"]
     assert len(drawn) == 6 * len(live) and {c["component"] for c in drawn} == {c["id"] for c in live}

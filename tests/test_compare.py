@@ -1,0 +1,102 @@
+"""`coaegis compare`: where two runs of one case part and what each decided, on real short runs."""
+
+import csv
+import json
+import shutil
+
+from runs import coaegis, run_short
+
+from coaegis.services.report.compare import compare_runs
+from coaegis.services.report.data import load_run
+
+
+def metric_steps(run_dir):
+    with open(run_dir / "metrics.csv") as f:
+        return [int(float(row["step"])) for row in csv.DictReader(f)]
+
+
+def prune_events(run_dir):
+    last = (run_dir / "distribution.jsonl").read_text().splitlines()[-1]
+    return {e["step"]: e for e in json.loads(last)["prune_events"]}
+
+
+def test_options_that_act_only_at_the_end_leave_every_update_identical(short_run, final_choice_run, tmp_path):
+    """final_candidates and final_episodes change only the final evaluation: against the
+    reference run of the same seed, every update and every prune is the same."""
+    (ref_dir, _), (choice_dir, _) = short_run, final_choice_run
+    result = compare_runs(load_run(choice_dir), load_run(ref_dir))
+    assert result["parted_at_step"] is None
+    assert result["identical_updates"] == len(metric_steps(ref_dir)) > 0
+    assert result["prunes"] and result["same_decisions"]
+    out = tmp_path / "cmp.json"
+    cli = coaegis("compare", str(choice_dir), str(ref_dir), "--json", str(out))
+    assert cli.returncode == 0, cli.stderr
+    assert f"identical in all {result['identical_updates']} PPO updates" in cli.stdout
+    assert json.loads(out.read_text())["identical_updates"] == result["identical_updates"]
+
+
+def test_an_evaluation_budget_parts_the_runs_at_the_update_after_its_first_longer_prune(short_run, tmp_path):
+    """eval_max_episodes lets a prune fly more batches. The extra designs come from the
+    optimiser's generator, so the runs are identical up to the first prune that flew more
+    batches, and differ from the next update on."""
+    ref_dir, _ = short_run
+    budget_dir = tmp_path / "budget"
+    run_short(budget_dir, extra=("--set", "eval_max_episodes=256"))
+    ref, budget = prune_events(ref_dir), prune_events(budget_dir)
+    longer = min(s for s in budget if s in ref and budget[s]["batches"] != ref[s]["batches"])
+    steps = metric_steps(ref_dir)
+    result = compare_runs(load_run(budget_dir), load_run(ref_dir))
+    assert result["parted_at_step"] == min(s for s in steps if s > longer)
+    assert result["identical_updates"] == sum(s <= longer for s in steps)
+    for p in result["prunes"]:  # each decision as the run recorded it, and "same" when they agree
+        assert p["a"]["pruned"] == sorted(budget[p["step"]]["pruned"])
+        assert p["b"]["pruned"] == sorted(ref[p["step"]]["pruned"])
+        assert p["same"] == (p["a"]["pruned"] == p["b"]["pruned"])
+    assert result["same_decisions"] == all(p["same"] for p in result["prunes"])
+
+
+def test_an_edited_update_or_prune_is_found(short_run, tmp_path):
+    """A copy of the run with one update's policy loss changed parts at that update; a copy with
+    one prune's decision changed is no replicate, and the text names that prune."""
+    ref_dir, _ = short_run
+    edited = tmp_path / "edited"
+    shutil.copytree(ref_dir, edited)
+    with open(edited / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    rows[3]["policy_loss"] = repr(float(rows[3]["policy_loss"]) + 1e-9)
+    with open(edited / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    result = compare_runs(load_run(edited), load_run(ref_dir))
+    assert result["identical_updates"] == 3 and result["parted_at_step"] == int(float(rows[3]["step"]))
+    assert result["same_decisions"]
+
+    lines = (edited / "distribution.jsonl").read_text().splitlines()
+    last = json.loads(lines[-1])
+    event = last["prune_events"][-1]
+    event["pruned"], event["survivors"] = event["survivors"][:1], event["pruned"] + event["survivors"][1:]
+    (edited / "distribution.jsonl").write_text("\n".join(lines[:-1] + [json.dumps(last)]) + "\n")
+    result = compare_runs(load_run(edited), load_run(ref_dir))
+    assert not result["same_decisions"] and [p["same"] for p in result["prunes"]][-1] is False
+    cli = coaegis("compare", str(edited), str(ref_dir))
+    assert cli.returncode == 0, cli.stderr
+    assert f"prune at {event['step']:,} (DIFFERENT)" in cli.stdout and "different prune decisions" in cli.stdout
+
+
+def test_runs_that_cannot_be_matched_are_refused_by_name(short_run, tmp_path):
+    ref_dir, _ = short_run
+    other = tmp_path / "other-case"
+    shutil.copytree(ref_dir, other)
+    summary = json.loads((other / "summary.json").read_text())
+    (other / "summary.json").write_text(json.dumps({**summary, "case": "ppf"}))
+    result = coaegis("compare", str(other), str(ref_dir))
+    assert result.returncode == 2
+    assert f"{other} is a ppf run and {ref_dir} a smd run" in result.stderr
+    missing = tmp_path / "missing"
+    result = coaegis("compare", str(missing), str(ref_dir))
+    assert result.returncode == 2 and f"{missing}: not a directory" in result.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = coaegis("compare", str(ref_dir), str(empty))
+    assert result.returncode == 2 and "not a run directory" in result.stderr
