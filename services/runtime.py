@@ -182,12 +182,18 @@ class Wait:
 
 
 def pump_until(bus: Bus, handle: Callable[[Event], None], done: Callable[[], bool], timeout: float,
-               what: str, stop: StopFlag, on_idle: Callable[[], None] | None = None, idle_every: float = 2.0) -> None:
-    """Drain the inbox into `handle` until `done()`; raise ServiceError after `timeout` seconds.
+               what: str, stop: StopFlag, on_idle: Callable[[], None] | None = None, idle_every: float = 2.0,
+               progress: Callable[[], object] | None = None) -> None:
+    """Drain the inbox into `handle` until `done()`; raise ServiceError after `timeout` seconds
+    without progress (a change of `progress()`, when given; else since the start).
     `on_idle` runs every `idle_every` seconds while waiting (e.g. to re-send a request)."""
     wait = Wait(what, timeout, stop)
     next_idle = time.monotonic() + idle_every
+    seen = progress() if progress is not None else None
     while not done():
+        if progress is not None and (now := progress()) != seen:
+            seen = now
+            wait.progressed()
         wait.check()
         if on_idle is not None and time.monotonic() >= next_idle:
             on_idle()

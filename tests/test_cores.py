@@ -9,7 +9,7 @@ from coaegis.common.config import build_config
 from coaegis.common.partition import assign_slots
 from coaegis.services.design_optimiser.core import OptimiserCore
 from coaegis.services.learner.core import FragmentRejected, LearnerCore
-from coaegis.services.rollout_worker.core import WorkerCore
+from coaegis.services.rollout_worker.core import WorkerCore, eval_block
 
 TARGET = np.array([0.6, -0.7])
 
@@ -223,6 +223,50 @@ def test_worker_restarts_every_slot_at_an_epoch_start_and_keeps_them_within_one(
     [fresh] = worker.groups
     assert fresh is not group and np.all(fresh.episode_length == 16)
     np.testing.assert_array_equal(fresh.designs, second["designs"])
+
+
+def test_a_worker_answers_a_long_evaluation_in_blocks_the_optimiser_takes_one_by_one():
+    """A share of more than one block (eval_block(n_env) items) comes back as one result per
+    block, each flown with the item at its row of a block-sized batch: the same returns
+    whichever worker flies the block. The optimiser takes each part as progress, refuses an item
+    it did not assign, and a request asked again gives the same results without flying them again."""
+    config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 2,
+                                            "final_candidates": 4, "final_episodes": 40})
+    case, block = get_case("smd"), eval_block(4)
+    learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
+    optimiser.incarnation = learner.incarnation
+    worker = WorkerCore("w", config, case)
+    worker.handle_weights(learner.weights_message())
+    optimiser.new_allocation(0)
+    request = optimiser.start_evaluation(["w"], final=True)  # 2 components x (8 + 40 + 4 x 40) items
+    items = request["assignment"]["w"]
+    n_full, rest = divmod(len(items), block)
+    assert n_full >= 2
+    chunks = list(worker.handle_eval(request))
+    assert [c["n_items"] for c in chunks] == [block] * n_full + ([rest] if rest else [])
+    np.testing.assert_array_equal(np.concatenate([c["items"] for c in chunks]), items)
+    again = list(worker.handle_eval(request))  # cached: the same results, nothing flown
+    assert len(again) == len(chunks) and all(a is c for a, c in zip(again, chunks))
+    # two workers split the request inside block 1: together their results are the one worker's
+    cut = block + 6
+    split = dict(request, assignment={"w": items[:cut], "v": items[cut:]})
+    other = WorkerCore("v", config, case)
+    other.handle_weights(learner.weights_message())
+    worker.eval_cache = {}
+    parts = list(worker.handle_eval(split)) + list(other.handle_eval(split))
+    assert [len(p["items"]) for p in parts][:3] == [block, 6, block - 6]
+    for name in ("items", "returns", "lengths"):
+        np.testing.assert_array_equal(np.concatenate([p[name] for p in parts]),
+                                      np.concatenate([c[name] for c in chunks]), err_msg=name)
+    with pytest.raises(ValueError, match="w returned items it was not assigned"):
+        optimiser.add_eval_result(dict(chunks[0], items=chunks[0]["items"] + len(items)))
+    done = []
+    for chunk in chunks:
+        assert not optimiser.evaluation_complete
+        assert optimiser.add_eval_result(chunk)
+        done.append(optimiser.eval_items_done())
+    assert done == list(np.cumsum([c["n_items"] for c in chunks])) and optimiser.evaluation_complete
+    assert optimiser.add_eval_result(chunks[0]) and optimiser.eval_items_done() == len(items)  # sent twice: once
 
 
 def test_lost_worker_slots_are_reassigned_and_the_batch_completes():

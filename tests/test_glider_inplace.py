@@ -190,9 +190,10 @@ def worker_fragments(reuse: bool):
     request = {"request": 1, "version": worker.policy_version, "incarnation": worker.incarnation,
                "designs": allocation["designs"], "seeds": np.array([5, 6, 7]),
                "assignment": {"w": np.arange(3, dtype=np.int32)}}
-    evals = [worker.handle_eval(request)]
+    [first] = worker.handle_eval(request)  # 3 items: one chunk
     worker.eval_cache = {}
-    evals.append(worker.handle_eval(dict(request, request=2)))
+    [second] = worker.handle_eval(dict(request, request=2))
+    evals = [first, second]
     return out, evals, worker.sims.built
 
 

@@ -58,8 +58,8 @@ def _build_samples() -> dict[str, dict]:
     assert len(episodes) >= 2 and len(fragment["episode_returns"]) == len(episodes)
 
     eval_request = optimiser.start_evaluation(["w1", "w2"])
-    eval_result = worker.handle_eval(messages.decode("eval_request", messages.encode("eval_request", eval_request)))
-    assert eval_result is not None and eval_result["n_items"] > 1
+    eval_result = next(worker.handle_eval(messages.decode("eval_request", messages.encode("eval_request", eval_request))))
+    assert eval_result["n_items"] > 1
 
     final = optimiser.start_evaluation(["w1"], final=True)
     rng = np.random.default_rng(0)

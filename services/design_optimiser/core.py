@@ -249,7 +249,9 @@ class OptimiserCore:
         if ev is None or result["request"] != ev["request"]["request"]:
             return False
         expected = ev["request"]["assignment"].get(result["worker"])
-        if expected is None or not np.array_equal(np.sort(result["items"]), expected):
+        items = np.asarray(result["items"])
+        # a worker answers its share in chunks (each its own result), so any part of it is welcome
+        if expected is None or not np.isin(items, expected).all() or np.unique(items).size != items.size:
             raise ValueError(f"worker {result['worker']} returned items it was not assigned")
         new = ~ev["done"][result["items"]]  # a result sent twice counts its steps once
         self.eval_steps += int(np.asarray(result["lengths"])[new].sum())
@@ -257,6 +259,10 @@ class OptimiserCore:
         ev["lengths"][result["items"]] = result["lengths"]
         ev["done"][result["items"]] = True
         return True
+
+    def eval_items_done(self) -> int:
+        """Items of the current evaluation request with a result: its progress."""
+        return 0 if self.evaluation is None else int(self.evaluation["done"].sum())
 
     @property
     def evaluation_complete(self) -> bool:

@@ -58,6 +58,10 @@ class LearnerService:
         keys = bus.keys
         bus.subscribe(keys.fragments, "fragment")
         bus.subscribe(keys.crashes, "crash")
+        # evaluation results are the optimiser's progress while the learner waits on it (a prune or
+        # the final evaluation can outlast round_timeout_s); the learner only counts them
+        bus.subscribe(keys.eval_results, "eval_result")
+        self.eval_results_seen: set[tuple[int, str, int]] = set()  # (request, worker, first item)
         self.crashes: dict[str, list[str]] = {}  # a crash's signature -> the workers it took down
         bus.subscribe_liveliness(keys.live_workers, "worker")
         bus.subscribe_liveliness(keys.live_optimiser, "optimiser")
@@ -99,6 +103,11 @@ class LearnerService:
             return
         if event.kind == "crash":
             self.see_crash(event)
+            return
+        if event.kind == "eval_result":
+            result = self.bus.decode(event)
+            if result is not None and len(result["items"]):  # a re-sent result is no progress
+                self.eval_results_seen.add((result["request"], result["worker"], int(result["items"][0])))
             return
         if event.kind == "fragment":
             t0 = time.perf_counter()
@@ -304,7 +313,9 @@ class LearnerService:
 
     def request(self, kind: str, key: str, reply_kind: str) -> dict:
         """Ask the optimiser (allocation for this version, or the final report). Retries while it
-        is alive but slow (up to round_timeout_s) and while it is gone (up to peer_wait_s)."""
+        is alive but slow (up to round_timeout_s without progress: a new evaluation result counts,
+        since a prune or the final evaluation may take longer) and while it is gone (up to
+        peer_wait_s)."""
         fields = {"version": self.core.version, "step": self.core.step, "incarnation": self.core.incarnation,
                   **self.core.episodes_message()}
         cfg = self.config
@@ -314,6 +325,8 @@ class LearnerService:
                                        f"{self.core.version} within {limit:.0f} s",
                     note=lambda: None if self.optimiser_alive else
                     f"waiting for the design optimiser (for the {kind} of version {self.core.version})")
+        self.eval_results_seen.clear()
+        seen = 0
         while True:
             reply = self.bus.request(key, f"{kind}_request", fields, reply_kind,
                                      timeout=cfg.round_timeout_s if self.optimiser_alive else 2.0)
@@ -321,6 +334,9 @@ class LearnerService:
                 return reply
             while (event := self.next_event(0.0)) is not None:
                 self.handle(event)
+            if len(self.eval_results_seen) > seen:  # the optimiser is evaluating, and results come in
+                seen = len(self.eval_results_seen)
+                wait.progressed()
             wait.check()
             time.sleep(0.2)
 

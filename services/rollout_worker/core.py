@@ -8,6 +8,7 @@ the fragment, episode and evaluation-result messages to publish. The Zenoh shell
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -297,22 +298,43 @@ class WorkerCore:
         return self.policy.value(self._pad(slots, obs), self._pad(slots, designs_norm))[slots]
 
     # --- evaluation ------------------------------------------------------------------------
-    def handle_eval(self, request: dict) -> dict | None:
-        """Run this worker's share of an evaluation with deterministic actions (the policy mean)."""
+    def handle_eval(self, request: dict) -> Iterator[dict]:
+        """Run this worker's share of an evaluation with deterministic actions (the policy mean),
+        yielding a result per block of the request as soon as it is flown, so that the optimiser
+        and the learner see a long evaluation progress. Block b holds the request's items
+        b*B .. (b+1)*B - 1 (B = eval_block(n_env)), and the network sees each at its row of a
+        B-row batch: an item's result then depends neither on the worker count nor on the
+        request's size.
+        Yields nothing when the share is not ours or our weights are not that version yet (the
+        caller retries); a request asked again yields the results it gave."""
         if request["request"] in self.eval_cache:
-            return self.eval_cache[request["request"]]
+            yield from self.eval_cache[request["request"]]
+            return
         items = request["assignment"].get(self.worker_id)
         if items is None or len(items) == 0 or self.policy_version != request["version"] \
                 or request["incarnation"] != self.incarnation:
-            return None  # not ours, or our weights are not that version yet (the caller retries)
-        with self.clock.timing("eval"):
-            returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][items],
-                                                request["seeds"][items], rows=items, n_rows=len(request["designs"]),
-                                                sims=self.sims)
-        result = {"request": request["request"], "worker": self.worker_id, "n_items": len(items),
-                  "items": items.astype(np.int32), "returns": returns, "lengths": lengths}
-        self.eval_cache = {request["request"]: result}
-        return result
+            return
+        n = eval_block(self.config.n_env)
+        results = []
+        for block in np.unique(items // n):
+            chunk = items[items // n == block]
+            with self.clock.timing("eval"):
+                returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][chunk],
+                                                    request["seeds"][chunk], rows=chunk - block * n, n_rows=n,
+                                                    sims=self.sims)
+            results.append({"request": request["request"], "worker": self.worker_id, "n_items": len(chunk),
+                            "items": chunk.astype(np.int32), "returns": returns, "lengths": lengths})
+            yield results[-1]
+        self.eval_cache = {request["request"]: results}
+
+
+EVAL_BLOCK_MIN = 128  # items: in smaller blocks the per-step overhead of the network pass and the simulator dominates
+
+
+def eval_block(n_env: int) -> int:
+    """Items per block of an evaluation request: a training batch (n_env), and at least
+    EVAL_BLOCK_MIN. A glider block of 128 missions takes about half a minute on one core."""
+    return max(n_env, EVAL_BLOCK_MIN)
 
 
 def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds: np.ndarray,

@@ -165,8 +165,7 @@ class WorkerService:
                 self.answered = (msg["incarnation"], msg["version"], msg["revision"], time.monotonic())
         if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
             request, self.pending_eval = self.pending_eval, None
-            result = self.core.handle_eval(request)
-            if result is not None:
+            for result in self.core.handle_eval(request):  # each chunk as soon as it is flown
                 with self.core.clock.timing("send"):
                     self.bus.put(keys.eval_result(self.worker_id), "eval_result", result)
 
