@@ -77,3 +77,53 @@ def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # 
     collect(3)
     settle()
     assert len(fragments) == 3
+
+
+def test_an_evaluation_request_put_again_before_the_answer_costs_no_result_twice(buses):  # noqa: F811
+    """The optimiser re-puts an evaluation request every 5 s while results are owed. A repeat that
+    reached the worker before its results went out is ignored; one after them is answered from
+    the cache (the results may have been lost)."""
+    from coaegis.services.design_optimiser.core import OptimiserCore
+
+    hub, connect = buses
+    config = small_config()
+    core = LearnerCore(config, get_case("smd"))
+    optimiser = OptimiserCore(config, get_case("smd"))
+    optimiser.incarnation = core.incarnation
+    optimiser.new_allocation(0)
+    worker = WorkerService(config, hub, "w1")
+    peer = connect()
+    peer.subscribe(peer.keys.eval_result("*"), "eval_result")
+    peer.declare_token(peer.keys.live_learner(core.incarnation))
+    pump(worker, lambda: core.incarnation in worker.live_learners)
+    put_until(worker, peer, "weights", weights(core), lambda: worker.core.policy_version == 0, "adopted the weights")
+    request = optimiser.start_evaluation(["w1"])
+    results = []
+
+    def deliver(n: int) -> None:
+        for _ in range(n):
+            peer.put(peer.keys.eval_request, "eval_request", request)
+        deadline = time.monotonic() + WAIT_S
+        while worker.bus.inbox.qsize() < n:
+            assert time.monotonic() < deadline, f"{worker.bus.inbox.qsize()} of {n} requests arrived"
+            time.sleep(0.01)
+        pump(worker, lambda: worker.bus.inbox.qsize() == 0)
+
+    def collect(n: int) -> None:
+        deadline = time.monotonic() + WAIT_S
+        while len(results) < n:
+            assert time.monotonic() < deadline, f"{len(results)} result(s) came, {n} expected"
+            event = peer.next_event(timeout=0.1)
+            if event is not None and (msg := peer.decode(event)) is not None:
+                results.append(msg)
+        end = time.monotonic() + 1.0  # and nothing more
+        while time.monotonic() < end:
+            event = peer.next_event(timeout=0.1)
+            assert event is None or peer.decode(event) is None, "an unexpected result"
+
+    deliver(2)  # the request and its repeat, both in before the worker starts on the first
+    collect(1)
+    assert results[0]["request"] == request["request"] and results[0]["worker"] == "w1"
+    deliver(1)  # a repeat after the answer: answered again, with the same returns
+    collect(2)
+    np.testing.assert_array_equal(results[1]["returns"], results[0]["returns"])

@@ -169,10 +169,14 @@ class OptimiserService:
         self.bus.put_bytes(self.bus.keys.eval_request, payload)
 
         def check_lost() -> None:
-            lost = [w for w in self.core.missing_eval_workers() if w not in self.workers]
+            missing = self.core.missing_eval_workers()
+            lost = [w for w in missing if w not in self.workers]
             if lost:
                 raise ServiceError(f"rollout worker(s) {lost} lost during evaluation")
-            self.bus.put_bytes(self.bus.keys.eval_request, payload)
+            # re-put for the workers that still owe results only: the others would send theirs again
+            owing = {w: request["assignment"][w] for w in missing}
+            self.bus.put_bytes(self.bus.keys.eval_request,
+                               messages.encode("eval_request", dict(request, assignment=owing)))
 
         pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
                    "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0,

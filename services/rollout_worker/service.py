@@ -40,6 +40,7 @@ class WorkerService:
         self.core = WorkerCore(worker_id, config, config.case_spec())
         self.pending_round: dict | None = None
         self.answered: tuple | None = None  # (incarnation, version, revision, monotonic s) of our last fresh answer
+        self.eval_answered: tuple | None = None  # (request, monotonic s) of the evaluation we last answered
         self.pending_eval: dict | None = None
         self.learner_seen = False
         self.live_learners: set[str] = set()  # incarnations whose liveliness token is up
@@ -70,6 +71,9 @@ class WorkerService:
             return
         if event.kind == "round" and self.is_echo(msg, event.received):
             return
+        if event.kind == "eval_request" and self.eval_answered is not None \
+                and self.eval_answered[0] == msg["request"] and event.received < self.eval_answered[1]:
+            return  # as for rounds: the optimiser re-put it before it could have our results
         self.dispatch(event.kind, msg)
 
     def is_echo(self, msg: dict, received: float) -> bool:
@@ -165,9 +169,13 @@ class WorkerService:
                 self.answered = (msg["incarnation"], msg["version"], msg["revision"], time.monotonic())
         if self.pending_eval is not None and self.pending_eval["version"] <= self.core.policy_version:
             request, self.pending_eval = self.pending_eval, None
-            for result in self.core.handle_eval(request):  # each chunk as soon as it is flown
+            sent = False
+            for result in self.core.handle_eval(request):  # each block as soon as it is flown
                 with self.core.clock.timing("send"):
                     self.bus.put(keys.eval_result(self.worker_id), "eval_result", result)
+                sent = True
+            if sent:
+                self.eval_answered = (request["request"], time.monotonic())
 
     def run(self) -> int:
         while self.exit_code is None:
