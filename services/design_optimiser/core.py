@@ -250,7 +250,7 @@ class OptimiserCore:
             return False
         expected = ev["request"]["assignment"].get(result["worker"])
         items = np.asarray(result["items"])
-        # a worker answers its share in chunks (each its own result), so any part of it is welcome
+        # a worker answers its share block by block (each its own result), so any part of it is welcome
         if expected is None or not np.isin(items, expected).all() or np.unique(items).size != items.size:
             raise ValueError(f"worker {result['worker']} returned items it was not assigned")
         new = ~ev["done"][result["items"]]  # a result sent twice counts its steps once

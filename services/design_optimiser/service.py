@@ -180,7 +180,7 @@ class OptimiserService:
 
         pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
                    "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0,
-                   progress=self.core.eval_items_done)  # workers answer in chunks: a long evaluation progresses
+                   progress=self.core.eval_items_done)  # workers answer block by block: a long evaluation progresses
 
     def trim_history(self) -> None:
         """After going back to a checkpoint, drop the states published after it: they will be

@@ -106,7 +106,7 @@ class LearnerService:
             return
         if event.kind == "eval_result":
             result = self.bus.decode(event)
-            if result is not None and len(result["items"]):  # a re-sent result is no progress
+            if result is not None and len(result["items"]):  # a block sent again adds nothing to the set
                 self.eval_results_seen.add((result["request"], result["worker"], int(result["items"][0])))
             return
         if event.kind == "fragment":
