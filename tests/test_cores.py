@@ -738,3 +738,27 @@ def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared
         assert request["n_items"] == n and len(set(request["seeds"].tolist())) == 10
     with pytest.raises(Exception, match="final_episodes: must be >= 0"):
         build_config("smd", overrides={"final_episodes": -2})
+
+
+@pytest.mark.parametrize("mode", ["uniform", "gmm"])
+def test_an_optimiser_restored_from_a_checkpoint_draws_what_it_would_have_drawn(mode):
+    """The Latin hypercubes draw from children spawned off the generator's seed sequence, a count
+    the generator's state leaves out: a restored uniform optimiser once drew its first epochs'
+    designs again. Restored from its checkpoint (and from one written before the count was
+    saved), it draws the same next allocation and final candidates as the optimiser that ran on."""
+    config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 4,
+                                            "mode": mode})
+    ran_on = OptimiserCore(config, get_case("smd"))
+    for version in range(3):
+        ran_on.new_allocation(version)
+    checkpoint = ran_on.state_dict()
+    legacy = {k: v for k, v in checkpoint.items() if k != "np_rng_spawned"}
+    expected_next = ran_on.new_allocation(3)["designs"]
+    expected_final = ran_on.start_evaluation(["w"], final=True)["designs"]
+    for state in (checkpoint, legacy):
+        restored = OptimiserCore(config, get_case("smd"))
+        restored.load_state_dict(state)
+        np.testing.assert_array_equal(restored.new_allocation(3)["designs"], expected_next)
+        np.testing.assert_array_equal(restored.start_evaluation(["w"], final=True)["designs"], expected_final)
+    first = OptimiserCore(config, get_case("smd")).new_allocation(0)["designs"]
+    assert mode == "gmm" or not np.array_equal(expected_next, first)  # uniform: a new hypercube each epoch

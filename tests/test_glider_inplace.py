@@ -190,7 +190,7 @@ def worker_fragments(reuse: bool):
     request = {"request": 1, "version": worker.policy_version, "incarnation": worker.incarnation,
                "designs": allocation["designs"], "seeds": np.array([5, 6, 7]),
                "assignment": {"w": np.arange(3, dtype=np.int32)}}
-    [first] = worker.handle_eval(request)  # 3 items: one chunk
+    [first] = worker.handle_eval(request)  # 3 items: one block
     worker.eval_cache = {}
     [second] = worker.handle_eval(dict(request, request=2))
     evals = [first, second]

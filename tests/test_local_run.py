@@ -255,6 +255,24 @@ def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_ru
     assert strip_volatile(resumed) == strip_volatile(reference)
 
 
+def test_a_resumed_uniform_run_gives_the_uninterrupted_result(tmp_path):
+    """Mode uniform draws a new Latin hypercube every epoch. Killed after five updates and
+    resumed, the run draws the designs it would have drawn, and ends as the uninterrupted run."""
+    reference = run_short(tmp_path / "reference", extra=("--mode", "uniform"))
+    run_dir = tmp_path / "resumed"
+    proc = start_short_run(run_dir, 5, "--mode", "uniform")
+    kids = children_of(proc.pid)
+    proc.kill()
+    proc.communicate(timeout=30)
+    deadline = time.monotonic() + 15
+    while any(alive(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    result = coaegis("run", "--resume", str(run_dir), "--workers", "2", "--no-progress")
+    assert result.returncode == 0, result.stderr[-3000:]
+    resumed = json.loads((run_dir / "summary.json").read_text())
+    assert resumed["resumed"] is True and strip_volatile(resumed) == strip_volatile(reference)
+
+
 def test_ppf_case_runs_over_zenoh(tmp_path):
     result = coaegis("run", "ppf", "--workers", "2", "--run-dir", str(tmp_path / "ppf"), "--no-progress",
                      "--set", "n_env=4", "--set", "n_design=2", "--set", "n_inner=1", "--set", "n_freeze=1",

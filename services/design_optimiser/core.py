@@ -29,6 +29,15 @@ from coaegis.common.prune_record import component_records, unresolved_pairs
 from coaegis.common.partition import assign_slots
 
 
+def respawned(rng: np.random.Generator, n_children_spawned: int) -> np.random.Generator:
+    """A generator on rng's seed sequence that has already spawned n_children_spawned children
+    (the count is read-only on a SeedSequence, so a new one is made); set its state next."""
+    seq = rng.bit_generator.seed_seq
+    again = np.random.SeedSequence(seq.entropy, spawn_key=seq.spawn_key, pool_size=seq.pool_size,
+                                   n_children_spawned=int(n_children_spawned))
+    return np.random.Generator(type(rng.bit_generator)(again))
+
+
 class OptimiserCore:
     def __init__(self, config: RunConfig, case: CaseSpec):
         self.config, self.case, self.space = config, case, case.design_space
@@ -427,6 +436,7 @@ class OptimiserCore:
         return {
             "mixture": self.mixture.state_dict() if self.mixture is not None else None,
             "np_rng": self.np_rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
+            "np_rng_spawned": self.np_rng.bit_generator.seed_seq.n_children_spawned,
             "allocation": self.allocation, "unclipped": self.unclipped, "epoch": self.epoch, "step": self.step,
             "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
             "ranking": self.ranking, "prune_events": self.prune_events, "postponed_prunes": self.postponed_prunes,
@@ -437,6 +447,12 @@ class OptimiserCore:
     def load_state_dict(self, state: dict) -> None:
         if self.mixture is not None:
             self.mixture.load_state_dict(state["mixture"])
+        # Latin hypercubes draw from children spawned off the seed sequence, and how many were
+        # spawned is not part of the generator's state: restore it too, or a resumed uniform run
+        # would draw its first epochs' designs again. Checkpoints without it: one spawn per
+        # allocation drawn (uniform), the initial means' one (gmm), none (fixed).
+        legacy = {"uniform": state["epoch"] + 1, "gmm": 1}.get(self.mode, 0)
+        self.np_rng = respawned(self.np_rng, state.get("np_rng_spawned", legacy))
         self.np_rng.bit_generator.state = state["np_rng"]
         self.torch_gen.set_state(state["torch_gen"])
         for name in ("allocation", "unclipped", "epoch", "step", "version", "outer_iterations", "n_updates",
