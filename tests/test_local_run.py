@@ -234,12 +234,10 @@ def test_killed_learner_or_optimiser_restarts_from_checkpoints_with_the_same_res
     assert timeline == steps
 
 
-def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_run, tmp_path):
-    """SIGKILL the launcher: its children die with it (PDEATHSIG); `coaegis run --resume` then
-    finishes the run with the uninterrupted run's numbers."""
-    _, reference = short_run
-    run_dir = tmp_path / "resumed"
-    proc = start_short_run(run_dir, 5)
+def kill_launcher_then_resume(run_dir: Path, *extra) -> dict:
+    """Start the short run, SIGKILL its launcher after five updates (its children die with it,
+    PDEATHSIG), then finish it with `coaegis run --resume`; the resumed summary."""
+    proc = start_short_run(run_dir, 5, *extra)
     kids = children_of(proc.pid)
     proc.kill()
     proc.communicate(timeout=30)
@@ -252,25 +250,21 @@ def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_ru
     assert result.returncode == 0, result.stderr[-3000:]
     resumed = json.loads((run_dir / "summary.json").read_text())
     assert resumed["resumed"] is True
-    assert strip_volatile(resumed) == strip_volatile(reference)
+    return resumed
+
+
+def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_run, tmp_path):
+    """SIGKILL the launcher: `coaegis run --resume` finishes the run with the uninterrupted run's numbers."""
+    _, reference = short_run
+    assert strip_volatile(kill_launcher_then_resume(tmp_path / "resumed")) == strip_volatile(reference)
 
 
 def test_a_resumed_uniform_run_gives_the_uninterrupted_result(tmp_path):
     """Mode uniform draws a new Latin hypercube every epoch. Killed after five updates and
     resumed, the run draws the designs it would have drawn, and ends as the uninterrupted run."""
     reference = run_short(tmp_path / "reference", extra=("--mode", "uniform"))
-    run_dir = tmp_path / "resumed"
-    proc = start_short_run(run_dir, 5, "--mode", "uniform")
-    kids = children_of(proc.pid)
-    proc.kill()
-    proc.communicate(timeout=30)
-    deadline = time.monotonic() + 15
-    while any(alive(k) for k in kids) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    result = coaegis("run", "--resume", str(run_dir), "--workers", "2", "--no-progress")
-    assert result.returncode == 0, result.stderr[-3000:]
-    resumed = json.loads((run_dir / "summary.json").read_text())
-    assert resumed["resumed"] is True and strip_volatile(resumed) == strip_volatile(reference)
+    resumed = kill_launcher_then_resume(tmp_path / "resumed", "--mode", "uniform")
+    assert strip_volatile(resumed) == strip_volatile(reference)
 
 
 def test_ppf_case_runs_over_zenoh(tmp_path):
