@@ -96,18 +96,18 @@ def test_same_seed_same_summary_for_any_worker_count(short_run, tmp_path):
     assert strip(other_seed) != strip(reference)
 
 
-def test_an_evaluation_longer_than_the_round_timeout_is_progress_not_a_stall(tmp_path):
-    """round_timeout_s bounds the time without progress. A final evaluation of 12,548 episodes
-    (49 designs x 256, and the n_eval draws) takes longer than the 2 s allowed here, yet each
-    worker sends its results block by block, so neither the optimiser waiting for them nor the
-    learner waiting for the final report gives up."""
+def test_a_final_choice_of_12548_episodes_flown_block_by_block_completes(tmp_path):
+    """A final evaluation of 12,548 episodes (49 designs x 256, and the n_eval draws), which the
+    workers answer in blocks of 128, under a 2 s round_timeout_s: every block reaches the
+    optimiser, which waits block by block (tests/test_waits.py), and every candidate is scored.
+    (The smd simulator flies a worker's whole share within the 2 s too, so this does not show
+    the timeout; the glider's evaluations do, docs/results.md.)"""
     run_dir = tmp_path / "long-eval"
     summary = run_short(run_dir, extra=("--set", "round_timeout_s=2", "--set", "final_candidates=48",
                                         "--set", "final_episodes=256"))
-    with open(run_dir / "metrics.csv") as f:
-        last_update_s = float(list(csv.DictReader(f))[-1]["wall_time_s"])
-    assert summary["wall_time_s"] - last_update_s > 2.0  # the final evaluation outlasted the timeout
     assert len(summary["final_candidates"]) == 48 * len(summary["final_components"])
+    assert summary["best_eval_return"] == max([c["eval_return"] for c in summary["final_candidates"]]
+                                              + [c["mean_eval_return"] for c in summary["final_components"]])
 
 
 def test_bad_config_names_the_field_and_starts_nothing(tmp_path):
