@@ -44,12 +44,10 @@ def time_share(case_name: str, n_items: int) -> dict:
     whole, _ = evaluate_designs(case, worker.policy, designs, seeds, sims=sims)
     one_pass = time.perf_counter() - t0
     block = eval_block(config.n_env)
+    request = {"request": 1, "version": worker.policy_version, "incarnation": worker.incarnation,
+               "designs": designs, "seeds": seeds, "assignment": {"w": items}}
     t0 = time.perf_counter()
-    parts = []
-    for b in np.unique(items // block):
-        chunk = items[items // block == b]
-        parts.append(evaluate_designs(case, worker.policy, designs[chunk], seeds[chunk], rows=chunk - b * block,
-                                      n_rows=block, sims=sims)[0])
+    parts = [result["returns"] for result in worker.handle_eval(request)]  # the worker's own blocks
     blocks = time.perf_counter() - t0
     # the network's floats may differ in the last digits between batch sizes; the episodes agree
     agree = float(np.max(np.abs(np.concatenate(parts) - whole)) / max(1.0, float(np.max(np.abs(whole)))))

@@ -17,8 +17,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from coaegis.services.report.data import RunData, RunDirError, load_run
 
 # metrics.csv columns that depend only on the data and the network, never on the wall clock
@@ -156,10 +154,4 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     print(render(result))
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1, default=_jsonable) + "\n")
-
-
-def _jsonable(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
