@@ -18,7 +18,7 @@ from coaegis.common.ppo_config import PPOConfig
 OUTER_WEIGHTS = ("standardised", "raw")  # the mixture update's episode weights (common.mixture)
 
 MODES = ("gmm", "uniform", "fixed")
-FINAL_PHASES = ("sample", "fix")
+FINAL_PHASES = ("sample", "fix", "choose")
 
 
 class ConfigError(ValueError):
@@ -89,16 +89,19 @@ class RunConfig:
     """mode=gmm's final choice: besides each live component's mean design, this many designs
     drawn from each live component, each flown by the final policy on final_episodes episodes
     (the episode seeds the means meet); the best of them all is the run's best design. It
-    matches the choice to the policy, as mode=uniform's best-of-N_design LHS designs is.
+    matches the choice to the policy, as mode=uniform's best-of-N_design LHS designs is. With
+    final_phase="choose" the choice is made after the last prune instead (final_phase).
     0: the means alone (Algorithm 1)."""
     final_episodes: int = 0
     """Episodes per candidate of the final choice: each mean and final_candidates design (gmm),
-    each of the N_design LHS designs (uniform), the one design (fixed); more episodes, a less
-    noisy choice. 0: n_eval."""
+    each of the N_design LHS designs (uniform), the one design (fixed), and final_phase="choose"'s
+    candidates; more episodes, a less noisy choice. 0: n_eval."""
     final_phase: str = "sample"
     """What mode=gmm trains on once the last prune has left one component: "sample" designs from
-    it as Algorithm 1 does, or "fix" its mean design (the design the run reports) and stop
-    updating the mixture, so the policy specialises on the design it will be judged with."""
+    it as Algorithm 1 does; "fix" its mean design (the design the run reports) and stop updating
+    the mixture, so the policy specialises on the design it will be judged with; or "choose" the
+    best of its mean and final_candidates designs drawn from it, each flown by the policy of that
+    moment on final_episodes episodes, then fix that one as "fix" does (the run reports it)."""
     design_lr: float = 0.05
     """Adam step size of the mixture update (normalised design coordinates)."""
     design_steps_per_update: int = 1
@@ -150,6 +153,8 @@ class RunConfig:
         need(self.design_lr > 0 and math.isfinite(self.design_lr), "design_lr", "must be a positive number")
         need(0 < self.init_std_fraction <= 1, "init_std_fraction", "must be in (0, 1]")
         need(self.final_phase in FINAL_PHASES, "final_phase", f"must be one of {', '.join(FINAL_PHASES)}")
+        need(self.final_phase != "choose" or self.final_candidates >= 1, "final_candidates",
+             "must be >= 1 with final_phase=choose (it chooses among the survivor's mean and these draws)")
         need(self.outer_weights in OUTER_WEIGHTS, "outer_weights", f"must be one of {', '.join(OUTER_WEIGHTS)}")
         need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
         need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")

@@ -367,6 +367,14 @@ def _decode_final_report(m: dict) -> dict:
                 raise MessageError("bad_type", "candidates: each must be a map")
             _design_map(c, "design"), _int(c, "component"), _float(c, "eval_return")
         report["candidates"] = candidates
+    if "choice" in m:  # final_phase = "choose": the design fixed after the last prune, and what it was chosen from
+        choice = _map(m, "choice")
+        _design_map(choice, "design"), _float(choice, "eval_return"), _int(choice, "step")
+        for c in _list(choice, "candidates", 10_000):
+            if not isinstance(c, dict):
+                raise MessageError("bad_type", "choice.candidates: each must be a map")
+            _design_map(c, "design"), _float(c, "eval_return")
+        report["choice"] = choice
     return report
 
 

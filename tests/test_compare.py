@@ -4,10 +4,13 @@ import csv
 import json
 import shutil
 
+import numpy as np
 from runs import coaegis, run_short
 
+from coaegis.common.cases import EVAL_STREAM, slot_seed
 from coaegis.services.report.compare import compare_runs
 from coaegis.services.report.data import load_run
+from coaegis.services.report.evaluate import reevaluate
 
 
 def metric_steps(run_dir):
@@ -53,6 +56,38 @@ def test_an_evaluation_budget_parts_the_runs_at_the_update_after_its_first_longe
         assert p["b"]["pruned"] == sorted(ref[p["step"]]["pruned"])
         assert p["same"] == (p["a"]["pruned"] == p["b"]["pruned"])
     assert result["same_decisions"] == all(p["same"] for p in result["prunes"])
+
+
+def test_final_phase_choose_trains_on_its_choice_from_the_last_prune_and_reports_it(short_run, tmp_path):
+    """final_phase=choose: after the last prune the optimiser flies the survivor's mean and 3
+    draws from it on 4 episodes each and fixes the best. The run is the reference's up to that
+    prune, trains on the chosen design alone from the next allocation on, and reports it, scored
+    by the final policy on the final evaluation's 4 episodes."""
+    ref_dir, _ = short_run
+    run_dir = tmp_path / "choose"
+    summary = run_short(run_dir, extra=("--set", "final_phase=choose", "--set", "final_candidates=3",
+                                        "--set", "final_episodes=4"))
+    choice = summary["final_phase_choice"]
+    assert len(choice["candidates"]) == 4 and choice["episodes"] == 4 and choice["candidates"][0]["mean"]
+    assert choice["eval_return"] == max(c["eval_return"] for c in choice["candidates"])
+    assert summary["best_design"] == choice["design"] and summary["final_components"][0]["id"] == choice["component"]
+    last_prune = max(prune_events(ref_dir))
+    assert choice["step"] == last_prune == max(prune_events(run_dir))
+    result = compare_runs(load_run(run_dir), load_run(ref_dir))
+    assert result["same_decisions"]
+    assert result["parted_at_step"] == min(s for s in metric_steps(ref_dir) if s > last_prune)
+    # every episode trained on after the choice flew the chosen design
+    states = [json.loads(line) for line in (run_dir / "distribution.jsonl").read_text().splitlines()]
+    first_fixed = [st for st in states if st["step"] == last_prune][-1]["epoch"]
+    chosen = [choice["design"][n] for n in states[-1]["space"]["names"]]
+    after = [d["design"] for st in states for d in st["recent_designs"] if d["epoch"] >= first_fixed]
+    before = [d["design"] for st in states for d in st["recent_designs"] if d["epoch"] < first_fixed]
+    assert after and all(d == chosen for d in after) and any(d != chosen for d in before)
+    # the reported score is the final policy's on the final evaluation's episodes (after 2 prunes and the choice)
+    seeds = np.array([slot_seed(0, j, EVAL_STREAM, 3) for j in range(4)], np.uint64)
+    again = reevaluate(run_dir, seeds=seeds)
+    assert again["design"] == summary["best_design"]
+    np.testing.assert_allclose(again["mean"], summary["best_eval_return"], rtol=1e-4)
 
 
 def test_an_edited_update_or_prune_is_found(short_run, tmp_path):

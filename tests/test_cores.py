@@ -5,7 +5,7 @@ import pytest
 
 from coaegis.common import messages
 from coaegis.common.cases import get_case
-from coaegis.common.config import build_config
+from coaegis.common.config import ConfigError, build_config
 from coaegis.common.partition import assign_slots
 from coaegis.services.design_optimiser.core import OptimiserCore
 from coaegis.services.learner.core import FragmentRejected, LearnerCore
@@ -37,17 +37,25 @@ def drive_schedule(config, eval_lengths=None):
                     updates.append(step)
                 if core.prune_due():
                     request = core.start_evaluation(["w"])
-                    returns = np.array([synthetic_return(d) for d in request["designs"]])
-                    core.add_eval_result({"request": request["request"], "worker": "w",
-                                          "items": np.arange(len(returns), dtype=np.int32), "returns": returns,
-                                          "lengths": np.full(len(returns), 256, np.int32) if eval_lengths is None
-                                          else eval_lengths(step, len(returns))})
-                    assert core.evaluation_complete
+                    fly_synthetic(core, request, None if eval_lengths is None else eval_lengths(step, request["n_items"]))
                     core.finish_prune_evaluation()
                     if not core.prune_postponed:
                         prunes.append((step, core.mixture.n_live))
+                if core.choice_due():  # final_phase = "choose"
+                    fly_synthetic(core, core.start_choice(["w"]))
+                    core.finish_choice()
             core.new_allocation(version)
     return core, prunes, updates
+
+
+def fly_synthetic(core, request, lengths=None):
+    """Answer an evaluation request with each design's synthetic return (episodes of 256 steps
+    unless lengths says otherwise)."""
+    returns = np.array([synthetic_return(d) for d in request["designs"]])
+    core.add_eval_result({"request": request["request"], "worker": "w",
+                          "items": np.arange(len(returns), dtype=np.int32), "returns": returns,
+                          "lengths": np.full(len(returns), 256, np.int32) if lengths is None else lengths})
+    assert core.evaluation_complete
 
 
 def test_paper_schedule_prunes_where_the_paper_shows_it():
@@ -528,6 +536,49 @@ def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     assert core.last_update["reason"].startswith("final phase")
     with pytest.raises(Exception, match="final_phase"):
         build_config("smd", overrides={"final_phase": "shrink"})
+
+
+def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after_the_last_prune():
+    sample, _, updates_sample = drive_schedule(build_config("smd"))
+    config = build_config("smd", overrides={"final_phase": "choose", "final_candidates": 5, "final_episodes": 3})
+    core, prunes, updates = drive_schedule(config)
+    assert prunes == [(61_440, 4), (122_880, 2), (184_320, 1)]
+    last_prune = prunes[-1][0]
+    assert updates == [u for u in updates_sample if u <= last_prune] and max(updates_sample) > last_prune
+    choice, names = core.choice, core.space.names
+    assert choice["step"] == last_prune and choice["episodes"] == 3 and len(choice["candidates"]) == 6
+    assert [c["mean"] for c in choice["candidates"]] == [True] + [False] * 5
+    (survivor,) = core.mixture.live_ids
+    mean = core.space.clip(np.array(core.mixture.components()[survivor]["mean"]))  # frozen since the choice
+    assert [choice["candidates"][0]["design"][n] for n in names] == pytest.approx(mean.tolist())
+    # the best candidate by its (synthetic) return, over the three episodes each flew
+    scored = [synthetic_return([c["design"][n] for n in names]) for c in choice["candidates"]]
+    assert [c["eval_return"] for c in choice["candidates"]] == pytest.approx(scored)
+    best = choice["candidates"][int(np.argmax(scored))]
+    assert choice["design"] == best["design"] and not best["mean"]  # the draws matter on this landscape
+    chosen = np.array([choice["design"][n] for n in names])
+    assert np.array_equal(core.allocation["designs"], np.repeat(chosen[None], config.n_env, axis=0))
+    assert set(core.allocation["components"].tolist()) == {survivor}
+    assert core.last_update["reason"].startswith("final phase")
+    # a resumed optimiser keeps the choice and allocates it again
+    again = OptimiserCore(config, get_case("smd"))
+    again.load_state_dict(core.state_dict())
+    assert again.choice == choice and again.in_final_phase and not again.choice_due()
+    assert np.array_equal(again.new_allocation(core.version)["designs"], core.allocation["designs"])
+    # the final evaluation flies the chosen design, which the run reports whatever the mean scores there
+    request = core.start_evaluation(["w"], final=True)
+    kinds = [what for what, _, _ in core.evaluation["groups"]]
+    assert kinds == ["samples", "mean", "chosen"] and request["n_items"] == config.n_eval + 2 * 3
+    fly_synthetic(core, request)
+    report = core.finish_final_evaluation()
+    assert report["best_design"] == choice["design"] and report["choice"] == choice
+    assert report["best_eval_return"] == pytest.approx(best["eval_return"]) and "candidates" not in report
+
+
+def test_final_phase_choose_needs_candidates_to_choose_among():
+    with pytest.raises(ConfigError, match="final_candidates.*final_phase=choose"):
+        build_config("smd", overrides={"final_phase": "choose"})
+    assert build_config("smd", overrides={"final_phase": "choose", "final_candidates": 1}).final_phase == "choose"
 
 
 def test_outer_weights_raw_reaches_the_mixture_and_changes_its_path_not_its_schedule():

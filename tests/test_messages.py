@@ -148,6 +148,18 @@ def test_round_trip(samples, kind):
         assert_same(out[name], fields[name], f"{kind}.{name}")
 
 
+# final_phase = "choose": what the optimiser reports of the design it fixed after the last prune
+CHOICE = {"step": 184_320, "version": 90, "component": 3, "design": {"k": 0.61, "c": -0.2}, "eval_return": -12.5,
+          "episodes": 3, "candidates": [{"design": {"k": 0.6, "c": -0.1}, "eval_return": -14.0, "mean": True},
+                                        {"design": {"k": 0.61, "c": -0.2}, "eval_return": -12.5, "mean": False}]}
+
+
+def test_round_trip_of_a_final_report_with_a_choice(samples):
+    report = dict(samples["final_report"], choice=CHOICE)
+    out = messages.decode("final_report", messages.encode("final_report", report))
+    assert_same(out["choice"], CHOICE, "final_report.choice")
+
+
 def test_round_trip_keeps_extreme_but_valid_values(samples):
     frag = dict(samples["fragment"])
     frag["designs"] = np.full_like(frag["designs"], -1.0)
@@ -459,6 +471,13 @@ MALFORMED = [
       id="final_report-candidate-return-inf"),
     C("final_report", put("candidates", [{"component": -1, "design": {"k": 0.5}, "eval_return": 1.0}]),
       "out_of_range", id="final_report-candidate-negative-component"),
+    C("final_report", put("choice", [1]), "bad_type", id="final_report-choice-list"),
+    C("final_report", put("choice", dict(CHOICE, eval_return=NAN)), "non_finite", id="final_report-choice-return-nan"),
+    C("final_report", put("choice", dict(CHOICE, design={"k": INF})), "non_finite", id="final_report-choice-design-inf"),
+    C("final_report", put("choice", dict(CHOICE, step=-1)), "out_of_range", id="final_report-choice-negative-step"),
+    C("final_report", put("choice", dict(CHOICE, candidates=[2])), "bad_type", id="final_report-choice-candidate-int"),
+    C("final_report", put("choice", dict(CHOICE, candidates=[{"design": {"k": 0.5}, "eval_return": NAN}])),
+      "non_finite", id="final_report-choice-candidate-return-nan"),
     # distribution
     C("distribution", put("phase", "bogus"), "out_of_range", id="distribution-bad-phase"),
     C("distribution", put("phase", ""), "bad_type", id="distribution-empty-phase"),

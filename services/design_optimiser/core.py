@@ -72,6 +72,7 @@ class OptimiserCore:
         self.evaluation: dict | None = None  # the request in flight and the results so far
         self.eval_batches: list = []  # earlier batches of an adaptive prune evaluation: (groups, {returns, lengths})
         self.final_report: dict | None = None
+        self.choice: dict | None = None  # final_phase = "choose": the design chosen after the last prune
         self.evaluating = False
         self.finished = False
 
@@ -120,9 +121,23 @@ class OptimiserCore:
 
     @property
     def in_final_phase(self) -> bool:
-        """final_phase = "fix" and the prunes have left one component: train on its mean design."""
-        return (self.mode == "gmm" and self.config.final_phase == "fix" and bool(self.prune_events)
-                and self.mixture.n_live == 1)
+        """The prunes have left one component and final_phase fixes a design: its mean ("fix") or,
+        once chosen, the best of its mean and draws ("choose"). Train on that design alone."""
+        if not (self.mode == "gmm" and bool(self.prune_events) and self.mixture.n_live == 1):
+            return False
+        return self.config.final_phase == "fix" or (self.config.final_phase == "choose" and self.choice is not None)
+
+    def final_phase_design(self) -> np.ndarray:
+        """The one design of the final phase: the chosen one, or the survivor's mean (clipped)."""
+        if self.choice is not None:
+            return np.array([self.choice["design"][n] for n in self.space.names])
+        (survivor,) = self.mixture.live_ids
+        return self.space.clip(np.array(self.mixture.components()[survivor]["mean"]))
+
+    def choice_due(self) -> bool:
+        """final_phase = "choose": the last prune has left one component and no design is chosen yet."""
+        return (self.mode == "gmm" and self.config.final_phase == "choose" and bool(self.prune_events)
+                and self.mixture.n_live == 1 and self.choice is None)
 
     def end_outer_iteration(self, step: int, version: int, episodes: list[dict]) -> dict:
         """Update the mixture on the episodes of the iteration that just ended (past the warm start)."""
@@ -154,7 +169,7 @@ class OptimiserCore:
         if self.in_final_phase:
             (survivor,) = self.mixture.live_ids
             components = np.full(n, survivor, np.int32)
-            designs = np.repeat(self.space.clip(np.array(self.mixture.components()[survivor]["mean"]))[None], n, axis=0)
+            designs = np.repeat(self.final_phase_design()[None], n, axis=0)
             unclipped = designs
         elif self.mode == "gmm":
             components = self.mixture.allocate(n).astype(np.int32)
@@ -194,7 +209,9 @@ class OptimiserCore:
                 if final:
                     mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
                     groups.append(("mean", c, np.repeat(mean[None], n_final, axis=0)))
-                    if n_candidates:  # drawn only when asked, so that a run without them keeps its draws
+                    if self.choice is not None:  # chosen after the last prune: the policy has trained on it since
+                        groups.append(("chosen", c, np.repeat(self.final_phase_design()[None], n_final, axis=0)))
+                    elif n_candidates:  # drawn only when asked, so that a run without them keeps its draws
                         _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
                         groups += [("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in candidates]
         elif self.mode == "uniform":
@@ -203,9 +220,33 @@ class OptimiserCore:
         else:
             groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_final, axis=0)))
         self.eval_batches = []
-        return self._request(groups, workers, final)
+        return self._request(groups, workers, "final" if final else "prune")
 
-    def _request(self, groups: list[tuple[str, int, np.ndarray]], workers: list[str], final: bool) -> dict:
+    def start_choice(self, workers: list[str]) -> dict:
+        """final_phase = "choose", after the last prune: the survivor's mean and final_candidates
+        designs drawn from it, each on final_episodes episodes (common random numbers)."""
+        n_final = self.config.final_episodes or self.config.n_eval
+        (c,) = self.mixture.live_ids
+        mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
+        _, drawn = self.mixture.sample(np.full(self.config.final_candidates, c), self.torch_gen)
+        groups = [("mean", c, np.repeat(mean[None], n_final, axis=0)),
+                  *(("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in drawn)]
+        self.eval_batches = []
+        return self._request(groups, workers, "choice")
+
+    def finish_choice(self) -> dict:
+        """Fix the best of the survivor's mean and its draws for the rest of the run."""
+        names = self.space.names
+        scored = [{"design": dict(zip(names, d[0].tolist())), "eval_return": r, "mean": what == "mean"}
+                  for what, _, d, r in self._group_returns()]
+        best = max(scored, key=lambda x: x["eval_return"])
+        self.choice = {"step": self.step, "version": self.version, "component": self.mixture.live_ids[0],
+                       "design": best["design"], "eval_return": best["eval_return"],
+                       "episodes": len(self.evaluation["groups"][0][2]), "candidates": scored}
+        self.evaluation, self.evaluating = None, False
+        return self.choice
+
+    def _request(self, groups: list[tuple[str, int, np.ndarray]], workers: list[str], kind: str) -> dict:
         designs = np.concatenate([g[2] for g in groups])
         # the j-th episode of every group meets the same seed (common random numbers)
         seeds = np.concatenate([self._eval_seeds(len(g[2])) for g in groups])
@@ -213,7 +254,7 @@ class OptimiserCore:
         request = {"request": self.eval_count, "version": self.version, "incarnation": self.incarnation,
                    "n_items": len(designs),
                    "designs": designs, "seeds": seeds, "assignment": assign_slots(workers, len(designs))}
-        self.evaluation = {"request": request, "groups": groups, "final": final,
+        self.evaluation = {"request": request, "groups": groups, "kind": kind,  # prune, choice or final
                            "returns": np.full(len(designs), np.nan), "lengths": np.zeros(len(designs), np.int64),
                            "done": np.zeros(len(designs), bool)}
         self.evaluating = True
@@ -225,7 +266,7 @@ class OptimiserCore:
         component the prune would drop."""
         ev = self.evaluation
         flown = len(self.eval_batches) + 1
-        if ev is None or ev["final"] or self.mode != "gmm" or flown >= self.eval_batch_cap():
+        if ev is None or ev["kind"] != "prune" or self.mode != "gmm" or flown >= self.eval_batch_cap():
             return False
         returns = self._group_arrays("samples")
         if self.unready_reasons({c: float(r.mean()) for c, r in returns.items()}):
@@ -251,7 +292,7 @@ class OptimiserCore:
         self.eval_batches.append((ev["groups"], {"returns": ev["returns"], "lengths": ev["lengths"]}))
         groups = [("samples", c, self.mixture.sample(np.full(self.config.n_eval, c), self.torch_gen)[1])
                   for c in self.mixture.live_ids]
-        return self._request(groups, workers, final=False)
+        return self._request(groups, workers, "prune")
 
     def add_eval_result(self, result: dict) -> bool:
         ev = self.evaluation
@@ -383,6 +424,8 @@ class OptimiserCore:
             drawn = [{"component": k, "design": dict(zip(names, d[0].tolist())), "eval_return": r}
                      for w, k, d, r in groups if w == "candidate"]
             candidates += [(c["design"], c["eval_return"]) for c in drawn]
+            if self.choice is not None:  # the design chosen after the last prune is the run's, whatever the mean scores
+                candidates = [(self.choice["design"], next(r for w, _, _, r in groups if w == "chosen"))]
         elif self.mode == "uniform":
             candidates = [(dict(zip(names, d[0].tolist())), r) for _, _, d, r in groups]
             centre = (self.space.lower + self.space.upper) / 2
@@ -399,8 +442,10 @@ class OptimiserCore:
         best_design, best_return = max(candidates, key=lambda c: c[1])
         self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return,
                              "eval_steps": self.eval_steps}
-        if self.mode == "gmm" and self.config.final_candidates:
+        if self.mode == "gmm" and self.config.final_candidates and self.choice is None:
             self.final_report["candidates"] = drawn
+        if self.choice is not None:
+            self.final_report["choice"] = self.choice
         self.evaluation, self.evaluating, self.finished = None, False, True
         return self.final_report
 
@@ -441,7 +486,7 @@ class OptimiserCore:
             "version": self.version, "outer_iterations": self.outer_iterations, "n_updates": self.n_updates,
             "ranking": self.ranking, "prune_events": self.prune_events, "postponed_prunes": self.postponed_prunes,
             "eval_count": self.eval_count,
-            "last_update": self.last_update, "eval_steps": self.eval_steps,
+            "last_update": self.last_update, "eval_steps": self.eval_steps, "choice": self.choice,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -460,6 +505,7 @@ class OptimiserCore:
             setattr(self, name, state[name])
         self.eval_steps = state.get("eval_steps", 0)  # checkpoints of earlier versions did not count them
         self.postponed_prunes = state.get("postponed_prunes", [])  # nor postponed prunes
+        self.choice = state.get("choice")  # nor final_phase = "choose"
         self.evaluation, self.evaluating, self.final_report, self.finished = None, False, None, False
         self.eval_batches = []
         self.observed = []

@@ -128,12 +128,18 @@ class OptimiserService:
                     log.info("mixture update %d at step %d: loss %.4f over %d episodes", core.n_updates,
                              req["step"], info["loss"], info["n_episodes"])
                 if core.prune_due():
-                    self.evaluate(final=False)
+                    self.evaluate(core.start_evaluation)
                     pruned = core.finish_prune_evaluation()
                     if not core.prune_postponed:
                         log.info("step %d: pruned components %s, %d live", req["step"], pruned, core.n_live())
                     else:
                         log.info("step %d: prune postponed: %s", req["step"], core.postponed_prunes[-1]["reason"])
+                if core.choice_due():
+                    self.evaluate(core.start_choice)
+                    choice = core.finish_choice()
+                    log.info("step %d: chose %s (%.1f on %d episodes, of %d candidates) for the final phase",
+                             req["step"], choice["design"], choice["eval_return"], choice["episodes"],
+                             len(choice["candidates"]))
             else:
                 core.step, core.version = req["step"], req["version"]
             allocation = core.new_allocation(req["version"])
@@ -147,16 +153,17 @@ class OptimiserService:
             self.follow(req)
             self.core.observe(self.core.episodes_of(req))
             self.core.step, self.core.version = req["step"], req["version"]
-            self.evaluate(final=True)
+            self.evaluate(lambda workers: self.core.start_evaluation(workers, final=True))
             self.core.finish_final_evaluation()
             self.publish_state()
         return self.core.final_report
 
-    def evaluate(self, final: bool) -> None:
-        """Evaluate, batch after batch while the core asks for more (adaptive prune evaluation)."""
+    def evaluate(self, start) -> None:
+        """Evaluate the request start(workers) builds (a prune's, the final choice's, the end's),
+        then batch after batch while the core asks for more (adaptive prune evaluation)."""
         pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
                    "a live rollout worker to evaluate on", self.stop)
-        request = self.core.start_evaluation(sorted(self.workers), final=final)
+        request = start(sorted(self.workers))
         self.publish_state()
         self.run_evaluation(request)
         while self.core.more_evaluation_needed():
