@@ -234,6 +234,32 @@ def test_killed_learner_or_optimiser_restarts_from_checkpoints_with_the_same_res
     assert timeline == steps
 
 
+def test_a_learner_that_fails_is_restarted_and_the_others_wait_for_it(short_run, tmp_path):
+    """Freeze the optimiser (SIGSTOP) until the learner gives up on its allocation
+    (round_timeout_s = 2 s), a ServiceError and exit 1, then let it go on. The learner must not
+    tell the others to stop: the launcher restarts it, the optimiser follows it back to its
+    checkpoint, and the run ends with the uninterrupted run's summary."""
+    _, reference = short_run
+    run_dir = tmp_path / "failed"
+    proc = start_short_run(run_dir, 5, "--set", "round_timeout_s=2")
+    learner, optimiser = (child_running(proc, m) for m in ("coaegis.services.learner",
+                                                            "coaegis.services.design_optimiser"))
+    os.kill(optimiser, signal.SIGSTOP)
+    try:
+        deadline = time.monotonic() + 30
+        while alive(learner) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not alive(learner)
+    finally:
+        os.kill(optimiser, signal.SIGCONT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert "learner exited with code 1" in err and "design-optimiser exited" not in err
+    assert "did not answer the allocation request" in (run_dir / "logs" / "learner.log").read_text()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert strip_volatile(summary) == strip_volatile(reference)
+
+
 def kill_launcher_then_resume(run_dir: Path, *extra) -> dict:
     """Start the short run, SIGKILL its launcher after five updates (its children die with it,
     PDEATHSIG), then finish it with `coaegis run --resume`; the resumed summary."""

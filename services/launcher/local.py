@@ -153,8 +153,10 @@ def child_specs(run_dir: Path, run_id: str, config_path: Path, hub: str, workers
     specs = [
         ChildSpec("design-optimiser", service("coaegis.services.design_optimiser", "optimiser"),
                   lambda attempt: logs / "optimiser.log", resumes),
+        # --supervised: a learner that fails leaves the others running for its restart (the supervisor
+        # stops them itself once it gives up)
         ChildSpec("learner", service("coaegis.services.learner", "learner", "--min-workers", str(workers),
-                                     "--startup-timeout", str(startup_timeout)),
+                                     "--startup-timeout", str(startup_timeout), "--supervised"),
                   lambda attempt: logs / "learner.log", resumes),
     ]
     for i in range(workers):

@@ -349,6 +349,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--min-workers", type=int, default=1, help="wait for this many rollout workers before starting")
     p.add_argument("--startup-timeout", type=float, default=120.0)
     p.add_argument("--resume", action="store_true", help="continue from the run directory's last checkpoint")
+    p.add_argument("--supervised", action="store_true",
+                   help="a supervisor restarts this learner after a failure and stops the other processes itself: "
+                        "on a failure, do not tell them to stop (they wait for the restarted learner)")
     args = p.parse_args(argv)
     setup_logging("learner", args.log_level)
     config = load_config(args)
@@ -358,8 +361,9 @@ def main(argv: list[str] | None = None) -> None:
             LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout, args.resume).run()
         except ServiceError as exc:
             log.error("%s", exc)
-            bus.put(bus.keys.control, "control", {"command": "stop", "reason": f"learner failed: {exc}"[:2000]})
             code = EXIT_FATAL if isinstance(exc, FatalError) else 1
+            if not (args.supervised and code != EXIT_FATAL):  # else a restart finds no optimiser left to follow it
+                bus.put(bus.keys.control, "control", {"command": "stop", "reason": f"learner failed: {exc}"[:2000]})
         else:
             code = 0
     sys.exit(code)
