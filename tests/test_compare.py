@@ -8,7 +8,7 @@ import numpy as np
 from runs import coaegis, run_short
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
-from coaegis.services.report.compare import compare_runs
+from coaegis.services.report.compare import compare_runs, render
 from coaegis.services.report.data import load_run
 from coaegis.services.report.evaluate import reevaluate
 
@@ -76,6 +76,8 @@ def test_final_phase_choose_trains_on_its_choice_from_the_last_prune_and_reports
     result = compare_runs(load_run(run_dir), load_run(ref_dir))
     assert result["same_decisions"]
     assert result["parted_at_step"] == min(s for s in metric_steps(ref_dir) if s > last_prune)
+    assert result["final"]["a"]["fixed_from_step"] == last_prune and result["final"]["b"]["fixed_from_step"] is None
+    assert f"trained on alone from step {last_prune:,}" in render(result)
     # every episode trained on after the choice flew the chosen design
     states = [json.loads(line) for line in (run_dir / "distribution.jsonl").read_text().splitlines()]
     first_fixed = [st for st in states if st["step"] == last_prune][-1]["epoch"]

@@ -68,7 +68,9 @@ def _means_at(run: RunData, step: int, ids: list[int]) -> dict[int, list[float]]
 def _final(run: RunData) -> dict:
     s = run.summary or {}
     live = [int(c["id"]) for c in run.states[-1]["components"] if c.get("live")] if run.states else []
-    return {"best_design": s.get("best_design"), "best_eval_return": s.get("best_eval_return"), "survivors": live}
+    choice = s.get("final_phase_choice")  # final_phase = "choose": the design fixed after the last prune
+    return {"best_design": s.get("best_design"), "best_eval_return": s.get("best_eval_return"), "survivors": live,
+            "fixed_from_step": choice["step"] if choice else None}
 
 
 def compare_runs(a: RunData, b: RunData) -> dict:
@@ -137,7 +139,9 @@ def render(result: dict) -> str:
         shown = _design(list(design.values())) if isinstance(design, dict) else "–"
         ret = f["best_eval_return"]
         lines.append(f"{tag.upper()} best design {shown}"
-                     + ("" if ret is None else f", optimiser's evaluation {ret:,.0f}"))
+                     + ("" if ret is None else f", optimiser's evaluation {ret:,.0f}")
+                     + ("" if f["fixed_from_step"] is None else f"; chosen and trained on alone from step "
+                        f"{f['fixed_from_step']:,} (final_phase = choose)"))
     return "\n".join(lines)
 
 
