@@ -82,6 +82,15 @@ def test_the_glider_preset_prunes_late_with_adaptive_evaluations_and_the_paper_t
     assert (ppf.n_freeze, ppf.n_prune, ppf.eval_max_batches) == (10, 10, 1)
 
 
+def test_the_glider_preset_makes_the_final_choice_on_32_missions_and_the_paper_choice_is_an_override():
+    config = build_config("glider")
+    assert (config.final_candidates, config.final_episodes, config.final_phase) == (16, 32, "sample")
+    means_alone = build_config("glider", overrides={"final_candidates": 0, "final_episodes": 0})
+    assert (means_alone.final_candidates, means_alone.final_episodes) == (0, 0)
+    for case in ("smd", "ppf"):  # the cheap cases report Algorithm 1's means
+        assert (build_config(case).final_candidates, build_config(case).final_episodes) == (0, 0)
+
+
 def test_the_glider_preset_gives_the_ppo_update_two_threads_and_a_bad_count_is_named():
     assert build_config("glider").learner_threads == 2
     assert build_config("smd").learner_threads == 1 and build_config("ppf").learner_threads == 1

@@ -192,7 +192,12 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         # gives the survivor's last 2.07 M steps full-size updates. Together, on seeds 0-2,
         # they made co-design beat Feather and random sampling; on seeds 3 and 4 the first prune
         # still came before the policy flew, and co-design lost (docs/cases.md, docs/results.md).
-        preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4},
+        # The final choice: the final policy picks among each survivor's mean and 16 designs drawn
+        # from it (gmm), or among the 16 LHS designs (uniform), on 32 missions each, not 8: two
+        # designs' returns on one mission differ by about 1,700, so 8 missions separate only
+        # candidates about 1,200 apart. It gained in both modes, post hoc over seven seeds and in-run.
+        preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4,
+                "final_candidates": 16, "final_episodes": 32},
         ppo_preset=dict(anneal_lr=False),
         analysis="coaegis.services.analysis_cli:analyse_glider_command",
         report_figures="coaegis.services.report.cli:glider_figures",
