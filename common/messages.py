@@ -378,6 +378,19 @@ def _decode_final_report(m: dict) -> dict:
     return report
 
 
+def _final_design(m: dict, n_params: int) -> dict:
+    """The final phase's one design: a finite point of the space (in its parameter order), whether
+    it is the survivor's mean or the chosen design, and the step it has been trained on alone since."""
+    final = _map(m, "final_design")
+    design = _list(final, "design", n_params)
+    if len(design) != n_params or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in design):
+        raise MessageError("bad_type", f"final_design.design: expected {n_params} numbers, one per parameter")
+    if not all(math.isfinite(x) for x in design):
+        raise MessageError("non_finite", "final_design.design: must be finite numbers")
+    return {"design": list(design), "source": _str(final, "source", {"mean", "chosen"}),
+            "since_step": _int(final, "since_step")}
+
+
 def _decode_distribution(m: dict) -> dict:
     comps = _list(m, "components", 10_000)
     for c in comps:
@@ -385,19 +398,25 @@ def _decode_distribution(m: dict) -> dict:
             raise MessageError("bad_type", "components: each needs a mean list")
         if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in c["mean"]):
             raise MessageError("non_finite", "components: mean must be finite numbers")
+    space = _map(m, "space")
+    phase = _str(m, "phase", {"freeze", "codesign", "final", "evaluating", "finished"})
+    if phase == "final" and "final_design" not in m:
+        raise MessageError("missing", "final_design: the final phase names its design")
+    final = {"final_design": _final_design(m, len(_list(space, "names", 64)))} if "final_design" in m else {}
     return {
         "step": _int(m, "step"),
         "version": _int(m, "version"),
         "epoch": _int(m, "epoch"),
-        "phase": _str(m, "phase", {"freeze", "codesign", "evaluating", "finished"}),
+        "phase": phase,
         "mode": _str(m, "mode", {"gmm", "uniform", "fixed"}),
-        "space": _map(m, "space"),
+        "space": space,
         "components": comps,
         "ranking": _list(m, "ranking"),
         "prune_events": _list(m, "prune_events"),
         "postponed_prunes": _list(m, "postponed_prunes"),
         "recent_designs": _list(m, "recent_designs"),
         "n_updates": _int(m, "n_updates"),
+        **final,
     }
 
 

@@ -534,6 +534,11 @@ def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     assert np.array_equal(core.allocation["designs"], np.repeat(mean[None], config.n_env, axis=0))
     assert set(core.allocation["components"].tolist()) == {survivor}
     assert core.last_update["reason"].startswith("final phase")
+    # the distribution state names the phase and its design, and the bus carries both
+    state = messages.decode("distribution", messages.encode("distribution", core.distribution_state()))
+    assert state["phase"] == "final"
+    assert state["final_design"] == {"design": pytest.approx(mean.tolist()), "source": "mean", "since_step": last_prune}
+    assert sample.phase == "codesign" and "final_design" not in sample.distribution_state()
     with pytest.raises(Exception, match="final_phase"):
         build_config("smd", overrides={"final_phase": "shrink"})
 
@@ -565,8 +570,11 @@ def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after
     again.load_state_dict(core.state_dict())
     assert again.choice == choice and again.in_final_phase and not again.choice_due()
     assert np.array_equal(again.new_allocation(core.version)["designs"], core.allocation["designs"])
+    final_design = {"design": pytest.approx(chosen.tolist()), "source": "chosen", "since_step": choice["step"]}
+    assert core.phase == "final" and core.distribution_state()["final_design"] == final_design
     # the final evaluation flies the chosen design, which the run reports whatever the mean scores there
     request = core.start_evaluation(["w"], final=True)
+    assert core.phase == "evaluating" and core.distribution_state()["final_design"] == final_design
     kinds = [what for what, _, _ in core.evaluation["groups"]]
     assert kinds == ["samples", "mean", "chosen"] and request["n_items"] == config.n_eval + 2 * 3
     fly_synthetic(core, request)

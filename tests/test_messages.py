@@ -160,6 +160,24 @@ def test_round_trip_of_a_final_report_with_a_choice(samples):
     assert_same(out["choice"], CHOICE, "final_report.choice")
 
 
+# the final phase (final_phase fix or choose): the one design trained on, in the space's order
+FINAL_DESIGN = {"design": [0.61, -0.2], "source": "chosen", "since_step": 184_320}
+
+
+def test_round_trip_of_a_distribution_in_the_final_phase(samples):
+    state = dict(samples["distribution"], phase="final", final_design=FINAL_DESIGN)
+    out = messages.decode("distribution", messages.encode("distribution", state))
+    assert out["phase"] == "final"
+    assert_same(out["final_design"], FINAL_DESIGN, "distribution.final_design")
+
+
+def with_final(**changes):
+    """A mutation putting the sample distribution in the final phase, its design changed by `changes`."""
+    def mutate(m):
+        m["phase"], m["final_design"] = "final", {**FINAL_DESIGN, **changes}
+    return mutate
+
+
 def test_round_trip_keeps_extreme_but_valid_values(samples):
     frag = dict(samples["fragment"])
     frag["designs"] = np.full_like(frag["designs"], -1.0)
@@ -494,6 +512,14 @@ MALFORMED = [
     C("distribution", put("n_updates", -1), "out_of_range", id="distribution-negative-updates"),
     C("distribution", put("epoch", True), "bad_type", id="distribution-epoch-bool"),
     C("distribution", put("space", []), "bad_type", id="distribution-space-list"),
+    C("distribution", put("phase", "final"), "missing", id="distribution-final-phase-without-design"),
+    C("distribution", put("final_design", [0.5, 0.5]), "bad_type", id="distribution-final-design-list"),
+    C("distribution", with_final(design=[0.5]), "bad_type", id="distribution-final-design-too-short"),
+    C("distribution", with_final(design=[0.5, 0.5, 0.5]), "bad_type", id="distribution-final-design-too-long"),
+    C("distribution", with_final(design=[0.5, True]), "bad_type", id="distribution-final-design-bool"),
+    C("distribution", with_final(design=[NAN, 0.5]), "non_finite", id="distribution-final-design-nan"),
+    C("distribution", with_final(source="median"), "out_of_range", id="distribution-final-design-bad-source"),
+    C("distribution", with_final(since_step=-1), "out_of_range", id="distribution-final-design-negative-step"),
     # metrics
     C("metrics", lambda m: m["values"].update(loss="high"), "bad_type", id="metrics-value-str"),
     C("metrics", lambda m: m["values"].update(done=True), "bad_type", id="metrics-value-bool"),

@@ -31,12 +31,13 @@ def component(cid: int, mean, cov, pruned_at=None) -> dict:
 
 
 def distribution(step=0, epoch=0, phase="freeze", components=None, designs=(), prune_events=(), space=SPACE2,
-                 version=None, postponed_prunes=()) -> dict:
+                 version=None, postponed_prunes=(), final_design=None) -> dict:
     """A distribution message as the monitor receives it: encoded and decoded like on the bus."""
     fields = {"step": step, "version": step // 2048 if version is None else version, "epoch": epoch, "phase": phase,
               "mode": "gmm", "space": space, "components": components or [], "ranking": [],
               "prune_events": list(prune_events), "postponed_prunes": list(postponed_prunes),
-              "recent_designs": list(designs), "n_updates": epoch}
+              "recent_designs": list(designs), "n_updates": epoch,
+              **({"final_design": final_design} if final_design is not None else {})}
     return messages.decode("distribution", messages.encode("distribution", fields))
 
 
@@ -107,6 +108,38 @@ def test_components_prune_and_status():
     assert s["prune_events"][0]["pruned"] == [1, 2]
     assert s["status"]["step"] == 4096 and s["status"]["progress"] == pytest.approx(0.25)
     assert s["components"][0]["std"] == pytest.approx([0.2, 0.3])
+
+
+def test_the_final_phase_shows_its_one_design_to_the_end():
+    state = MonitorState(run="r", total_steps=16384)
+    state.apply_distribution(distribution(step=4096, epoch=2, phase="codesign", components=four_components()))
+    assert state.snapshot()["final_design"] is None
+    one_left = four_components(pruned=(1, 2, 3))
+    chosen = {"design": [0.625, -0.25], "source": "chosen", "since_step": 8192}
+    state.apply_distribution(distribution(step=10240, epoch=5, phase="final", components=one_left,
+                                          final_design=chosen))
+    s = state.snapshot()
+    assert s["status"]["phase"] == "final" and s["status"]["phase_label"] == "final phase: the chosen design"
+    assert s["final_design"] == {"design": [0.625, -0.25], "named": {"k": 0.625, "c": -0.25}, "source": "chosen",
+                                 "source_label": "the chosen design", "since_step": 8192}
+    text = render(s, width=120)
+    assert "phase final phase: the chosen design" in text
+    assert "final phase: trains on the chosen design (k 0.625, c -0.25) alone since step 8,192" in text
+    # the final evaluation and the end keep naming the design; the phase is theirs
+    state.apply_distribution(distribution(step=16384, epoch=8, phase="finished", components=one_left,
+                                          final_design=dict(chosen, source="mean")))
+    s = state.snapshot()
+    assert s["status"]["phase_label"] == "finished" and s["final_design"]["source_label"] == "the survivor's mean"
+    assert "trains on the survivor's mean (k 0.625, c -0.25)" in render(s)
+    # a replayed distribution.jsonl line is not validated on the bus: a damaged design shows nothing
+    for damaged in ({"design": [0.5], "source": "mean", "since_step": 1}, {"design": [0.5, None], "source": "mean",
+                    "since_step": 1}, {"design": [0.5, 0.5], "source": "guess", "since_step": 1}, [0.5, 0.5]):
+        replayed = MonitorState(run="r", source="replay")
+        assert replayed.apply_distribution(dict(distribution(step=10240, epoch=5, phase="final", components=one_left,
+                                                             final_design=chosen), final_design=damaged))
+        s = replayed.snapshot()
+        assert s["final_design"] is None and s["status"]["phase_label"] == "final phase: one design"
+        assert "trains on" not in render(s)
 
 
 def test_an_older_state_never_replaces_a_newer_one_and_a_repeat_adds_nothing():

@@ -25,16 +25,18 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _browser import SKIP_BROWSER, network_urls, start_browser
 
 # 8 slots x 256 steps a round, an outer iteration per round, warm start of one round, a prune every
 # second outer iteration: 4 components at the start, 2 after step 4096, 1 after step 8192. The run
 # goes on to 49152 so that monitors B and C, started once it is under way, have seconds to come up and
-# be asked for tokens before it ends (at 12288 the whole run took 2 s and could end first).
+# be asked for tokens before it ends (at 12288 the whole run took 2 s and could end first). After the
+# last prune it trains on the survivor's mean alone (final_phase = "fix"), which the page must show.
 SHORT = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "n_env=8", "--set", "n_design=4",
          "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=4",
-         "--total-steps", "49152"]
+         "--set", "final_phase=fix", "--total-steps", "49152"]
 TOTAL = int(SHORT[-1])
 VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
 RUN_TIMEOUT_S = 150.0
@@ -56,7 +58,9 @@ return {frames: m.frames, step: parseInt(txt('step').replace(/,/g, ''), 10), nLi
         pruneLog: document.querySelectorAll('#prune-log li:not(.muted)').length,
         pruneRows: [...document.querySelectorAll('#prune-log > li:last-child tr.prune-row')].map(
           (tr) => [...tr.children].map((td) => td.textContent)),
-        workers: document.querySelectorAll('#workers li').length};
+        workers: document.querySelectorAll('#workers li').length,
+        finalStars: sets.filter((d) => d.kind === 'final').map((d) => [d.data[0].x, d.data[0].y]),
+        finalText: txt('final-design')};
 """
 
 
@@ -137,6 +141,7 @@ class Scenario:
     run_err: str = ""
     observations: list[dict] = field(default_factory=list)
     browser_error: str | None = None
+    run_dir: Path | None = None
     urls: list[str] = field(default_factory=list)
     resource_urls: list[str] = field(default_factory=list)
     base: str = ""
@@ -157,7 +162,7 @@ def scenario(tmp_path_factory) -> Scenario:
     assert ref.returncode == 0, ref.stderr[-3000:]
     sc = Scenario(reference=json.loads((ref_dir / "summary.json").read_text()))
 
-    run_dir = base_dir / "monitored"
+    run_dir = sc.run_dir = base_dir / "monitored"
     ports = {name: free_port() for name in "ABC"}
     sc.base = f"http://127.0.0.1:{ports['A']}/"
     a = Monitor("A", monitor_argv(ports["A"], "--run-dir", str(run_dir)), base_dir / "monitor-A.log", ports["A"])
@@ -337,6 +342,19 @@ def test_dashboard_shows_components_prunes_and_the_step_counter(scenario):
     assert final["step"] == TOTAL and final["state"] == "finished" and final["nLive"] == 1, final
     assert final["designs"] > 0 and max(o["workers"] for o in obs) == 2
     assert max(o["frames"] for o in obs) >= 3
+    # the final phase: a star at the survivor's mean and a line naming it, from the last prune on
+    last = json.loads((sc.run_dir / "distribution.jsonl").read_text().splitlines()[-1])
+    prune_step = last["prune_events"][-1]["step"]
+    assert last["final_design"] == {"design": last["final_design"]["design"], "source": "mean",
+                                    "since_step": prune_step}, last.get("final_design")
+    (survivor,) = [c for c in last["components"] if c["live"]]
+    mean = np.clip(survivor["mean"], last["space"]["lower"], last["space"]["upper"])
+    assert last["final_design"]["design"] == pytest.approx(mean.tolist())
+    assert final["finalStars"] == [pytest.approx(last["final_design"]["design"])], final
+    assert "trains on the survivor's mean (k " in final["finalText"], final
+    assert final["finalText"].endswith(f"alone since step {prune_step:,}."), final
+    assert not any(o["finalStars"] or o["finalText"] for o in obs if o["nLive"] > 1)
+    assert "final phase: the survivor's mean" in {o["phase"] for o in obs}, sorted({o["phase"] for o in obs})
     for path in sc.screenshots:
         assert path.stat().st_size > 10_000
 

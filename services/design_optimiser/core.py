@@ -109,6 +109,8 @@ class OptimiserCore:
             return "finished"
         if self.evaluating:
             return "evaluating"
+        if self.in_final_phase:
+            return "final"
         return "codesign" if self.past_freeze and self.mode == "gmm" else "freeze"
 
     def needs_new_epoch(self, version: int) -> bool:
@@ -126,6 +128,17 @@ class OptimiserCore:
         if not (self.mode == "gmm" and bool(self.prune_events) and self.mixture.n_live == 1):
             return False
         return self.config.final_phase == "fix" or (self.config.final_phase == "choose" and self.choice is not None)
+
+    def final_design_state(self) -> dict | None:
+        """The final phase's one design for the distribution state, or None outside it: the design
+        (space order), whether it is the survivor's mean or the chosen one, and from which step."""
+        if not self.in_final_phase:
+            return None
+        if self.choice is not None:
+            return {"design": self.final_phase_design().tolist(), "source": "chosen",
+                    "since_step": int(self.choice["step"])}
+        return {"design": self.final_phase_design().tolist(), "source": "mean",
+                "since_step": int(self.prune_events[-1]["step"])}
 
     def final_phase_design(self) -> np.ndarray:
         """The one design of the final phase: the chosen one, or the survivor's mean (clipped)."""
@@ -471,6 +484,7 @@ class OptimiserCore:
             "components": components, "ranking": self.ranking, "prune_events": self.prune_events,
             "postponed_prunes": self.postponed_prunes,
             "recent_designs": recent, "n_updates": self.n_updates,
+            **({"final_design": final} if (final := self.final_design_state()) is not None else {}),
         }
 
     def n_live(self) -> int:

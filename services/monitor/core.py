@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-PHASE_LABELS = {"freeze": "warm start (freeze)", "codesign": "co-design", "evaluating": "evaluating",
-                "finished": "finished"}
-_PHASE_RANK = {"freeze": 0, "codesign": 0, "evaluating": 1, "finished": 2}
+PHASE_LABELS = {"freeze": "warm start (freeze)", "codesign": "co-design", "final": "final phase: one design",
+                "evaluating": "evaluating", "finished": "finished"}
+FINAL_SOURCE_LABELS = {"mean": "the survivor's mean", "chosen": "the chosen design"}
+_PHASE_RANK = {"freeze": 0, "codesign": 0, "final": 0, "evaluating": 1, "finished": 2}
 ELLIPSE_POINTS = 48
 MAX_DESIGNS = 1500
 DESIGN_EPOCHS = 4  # sampled designs of this many most recent epochs are shown
@@ -233,6 +234,27 @@ class MonitorState:
         last_epoch = max(d["epoch"] for d in self.designs)
         return [d for d in self.designs if d["epoch"] > last_epoch - DESIGN_EPOCHS]
 
+    def _final_design(self) -> dict | None:
+        """The one design the final phase trains on (final_phase fix or choose), named, or None."""
+        final = self.dist.get("final_design") if self.dist else None
+        names = list(self.dist["space"]["names"]) if self.dist else []
+        # a replayed distribution.jsonl line is not validated like a bus message: show nothing odd
+        if not isinstance(final, dict) or final.get("source") not in FINAL_SOURCE_LABELS:
+            return None
+        design = [_finite(x) for x in final.get("design") or []]
+        if len(design) != len(names) or None in design or _finite(final.get("since_step")) is None:
+            return None
+        return {"design": design, "named": dict(zip(names, design)), "source": final["source"],
+                "source_label": FINAL_SOURCE_LABELS[final["source"]], "since_step": int(final["since_step"])}
+
+    def _phase_label(self) -> str:
+        if self.dist is None:
+            return "waiting"
+        phase, final = self.dist["phase"], self._final_design()
+        if phase == "final" and final is not None:
+            return f"final phase: {final['source_label']}"
+        return PHASE_LABELS.get(phase, phase)
+
     def snapshot(self) -> dict:
         dist = self.dist
         designs = self._recent_designs()
@@ -256,7 +278,7 @@ class MonitorState:
                 "progress": (min(step / self.total_steps, 1.0) if self.total_steps else None),
                 "version": max(self.metrics_version, int(dist["version"]) if dist else 0),
                 "phase": dist["phase"] if dist else None,
-                "phase_label": PHASE_LABELS.get(dist["phase"], dist["phase"]) if dist else "waiting",
+                "phase_label": self._phase_label(),
                 "mode": dist["mode"] if dist else None,
                 "epoch": int(dist["epoch"]) if dist else None,
                 "n_updates": int(dist["n_updates"]) if dist else None,
@@ -276,6 +298,7 @@ class MonitorState:
             "designs": designs,
             "return_range": rng,
             "ranking": list(dist.get("ranking") or []) if dist else [],
+            "final_design": self._final_design(),
             "prune_events": list(dist.get("prune_events") or []) if dist else [],
             "postponed_prunes": list(dist.get("postponed_prunes") or []) if dist else [],
             "curve": {"step": list(self.curve_step), "mean_return_100": list(self.curve_return)},

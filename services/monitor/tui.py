@@ -60,6 +60,11 @@ def render(s: dict, width: int = 100) -> str:
             pruned = f"{c['pruned_at']:,}" if c["pruned_at"] is not None else ""
             lines.append(f"  {c['id']:>4}  {'yes' if c['live'] else 'no':<4}  " + "".join(f"{x:<{col}}" for x in cells)
                          + pruned)
+    final = s.get("final_design")
+    if final:
+        design = ", ".join(f"{n} {v:.4g}" for n, v in final["named"].items())
+        lines.append(f"final phase: trains on {final['source_label']} ({design}) alone since step "
+                     f"{final['since_step']:,}")
     events = s.get("prune_events") or []
     lines.append("")
     lines.append(f"prune events: {len(events)}")

@@ -7,7 +7,8 @@ const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b
                  "#bcbd22", "#17becf"];
 const VIRIDIS = [[68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142], [31, 158, 137],
                  [53, 183, 121], [109, 205, 89], [180, 222, 44], [253, 231, 37]];
-const PHASE_CLASS = {freeze: "freeze", codesign: "codesign", evaluating: "evaluating", finished: "finished"};
+const PHASE_CLASS = {freeze: "freeze", codesign: "codesign", final: "final", evaluating: "evaluating",
+                     finished: "finished"};
 
 const monitor = {snapshot: null, frames: 0, pairCharts: [], pairKey: null, rewardChart: null};
 window.coaegisMonitor = monitor;
@@ -65,6 +66,12 @@ function pairDatasets(pair, snap) {
     sets.push({kind: "mean", component: c.id, live: c.live, tag, label: `${tag} mean`, type: "scatter",
                data: [{x: c.mean[0], y: c.mean[1]}], pointStyle: c.live ? "crossRot" : "cross", pointRadius: 7,
                borderWidth: 2, borderColor: compColor(c.id, alpha), backgroundColor: compColor(c.id, alpha), order: 0});
+  }
+  if (snap.final_design) {  // the final phase's one design: a star over everything else
+    const f = snap.final_design;
+    sets.push({kind: "final", label: `final design (${f.source_label})`, type: "scatter", order: -1,
+               data: [{x: f.design[pair.x], y: f.design[pair.y]}], pointStyle: "star", pointRadius: 10,
+               borderWidth: 2, borderColor: "#111827", backgroundColor: "#111827"});
   }
   const [lo, hi] = snap.return_range || [0, 1];
   const span = hi - lo || 1;
@@ -169,6 +176,10 @@ function renderStatus(s) {
   const [lo, hi] = s.return_range || [null, null];
   $("ret-lo").textContent = fmt(lo, 1);
   $("ret-hi").textContent = fmt(hi, 1);
+  const f = s.final_design;
+  $("final-design").textContent = f ? `Final phase: trains on ${f.source_label} (` +
+    Object.entries(f.named).map(([n, v]) => `${n} ${v.toPrecision(4)}`).join(", ") +
+    `) alone since step ${fmt(f.since_step)}.` : "";
   $("design-caption").textContent = s.designs && s.designs.length
     ? `(${s.designs.length} recent designs, ${st.mode || ""})` : (st.mode ? `(${st.mode})` : "");
 }
