@@ -4,6 +4,7 @@ synthetic pitch-plunge-flap run directory (3 design parameters: the pairwise gri
 from __future__ import annotations
 
 import json
+import math
 import struct
 import subprocess
 import sys
@@ -146,6 +147,29 @@ def test_reward_curve_aggregates_seeds_per_mode(study):
     assert all(r.run_id in figure_text(fig) for r in runs)
 
 
+def test_a_studys_list_of_run_ids_stays_below_the_axis_label_and_inside_the_figure(study):
+    """Twenty-one runs (a seven-seed study of three modes) name themselves in a footer of several
+    lines; it must not cover the x-axis label or the tick labels, nor run past the right edge."""
+    import dataclasses
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    runs = [load_run(d) for d in study.values()]
+    many = [dataclasses.replace(runs[i % len(runs)], run_id=f"glider-uniform-s{i}-20261224-203232-{i:04x}")
+            for i in range(21)]
+    for some in (runs, many):
+        fig = figures.reward_figure(some)
+        renderer = FigureCanvasAgg(fig).get_renderer()
+        (footer,) = [t for t in fig.texts if "runs:" in t.get_text()]
+        ax = fig.axes[0]
+        box = footer.get_window_extent(renderer)
+        for other in (ax.xaxis.label, *ax.get_xticklabels()):
+            if other.get_text():
+                assert not box.overlaps(other.get_window_extent(renderer)), other.get_text()
+        assert box.x1 <= fig.bbox.x1 and box.y0 >= fig.bbox.y0
+        assert all(r.run_id in footer.get_text().replace("\n", " ") for r in some)
+
+
 def test_landscape_at_requested_steps_labels_units_and_prunes(study, tmp_path, capsys):
     gmm = study[("gmm", 0)]
     out = tmp_path / "one"
@@ -218,6 +242,61 @@ def test_ppf_report_draws_critical_speeds_root_locus_and_the_pairwise_grid(tmp_p
                       ("k_alpha [N m/rad]", "k_beta [N m/rad]")}
     md = (out / "report.md").read_text()
     assert all(f"![{name}]({name})" in md for name in expected)
+
+
+def test_the_final_phases_design_is_a_star_in_every_pair_plot_and_named_in_the_title(tmp_path):
+    """A state of the final phase carries final_design (docs/architecture.md): the landscape marks
+    it in each pair of the pairwise grid and names it above the plots; a damaged one (a replayed
+    line is not validated like a bus message) and a state without one draw no star."""
+    write_ppf_run(tmp_path / "ppf")
+    run = load_run(tmp_path / "ppf")
+    last = run.states[-1]
+    design = [-0.31, 171.5, 7.25]
+    last["phase"] = "final"
+    last["final_design"] = {"design": design, "source": "chosen", "since_step": 4096}
+
+    def stars(fig):
+        return {(ax.get_xlabel().split()[0], ax.get_ylabel().split()[0]): line.get_xydata().tolist()
+                for ax in fig.axes for line in ax.get_lines() if line.get_marker() == "*"}
+
+    fig = figures.landscape_figure(run, len(run.states) - 1)
+    names = last["space"]["names"]
+    assert stars(fig) == {(names[j], names[i]): [[design[j], design[i]]] for i in range(1, 3) for j in range(i)}
+    assert "final design (the chosen design): x_cg_w -0.31, k_alpha 171.5, k_beta 7.25, since step 4,096" \
+        in fig._suptitle.get_text()
+    for damaged in ({"design": design[:2], "source": "chosen", "since_step": 4096},
+                    {"design": [math.nan, *design[1:]], "source": "chosen", "since_step": 4096},
+                    {"design": design, "source": "guess", "since_step": 4096}, "star"):
+        last["final_design"] = damaged
+        fig = figures.landscape_figure(run, len(run.states) - 1)
+        assert stars(fig) == {} and "final design" not in fig._suptitle.get_text(), damaged
+    assert stars(figures.landscape_figure(run, 0)) == {}
+
+
+def test_a_one_parameter_landscape_draws_returns_bands_and_the_final_design(tmp_path):
+    """One design parameter (a user's env may have one): returns against the parameter, one mean
+    line per component, and the final phase's design as a star on the top edge, named in the title."""
+    write_ppf_run(tmp_path / "ppf")
+    run = load_run(tmp_path / "ppf")
+    for state in run.states:
+        space = state["space"]
+        state["space"] = {k: v[:1] for k, v in space.items()}
+        for c in state["components"]:
+            c["mean"], c["cov"] = c["mean"][:1], [[np.asarray(c["cov"])[0, 0]]]
+        for d in state["recent_designs"]:
+            d["design"] = d["design"][:1]
+    last = run.states[-1]
+    last["phase"], last["final_design"] = "final", {"design": [-0.31], "source": "mean", "since_step": 4096}
+    fig = figures.landscape_figure(run, len(run.states) - 1)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "x_cg_w [semi-chords]" and ax.get_ylabel() == "episode return"
+    means = sorted(line.get_xdata()[0] for line in ax.get_lines() if line.get_marker() != "*")
+    assert means == pytest.approx(sorted(c["mean"][0] for c in last["components"]))
+    (star,) = [line for line in ax.get_lines() if line.get_marker() == "*"]
+    assert star.get_xydata().tolist() == [[-0.31, 1.0]]
+    assert "final design (the survivor's mean): x_cg_w -0.31, since step 4,096" in fig._suptitle.get_text()
+    returns = sorted(d["return"] for d in figures.designs_for(run, len(run.states) - 1))
+    assert sorted(ax.collections[0].get_offsets()[:, 1]) == pytest.approx(returns)
 
 
 def test_glider_flight_path_needs_a_final_design_and_a_policy(tmp_path, capsys):

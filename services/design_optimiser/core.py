@@ -134,11 +134,9 @@ class OptimiserCore:
         (space order), whether it is the survivor's mean or the chosen one, and from which step."""
         if not self.in_final_phase:
             return None
-        if self.choice is not None:
-            return {"design": self.final_phase_design().tolist(), "source": "chosen",
-                    "since_step": int(self.choice["step"])}
-        return {"design": self.final_phase_design().tolist(), "source": "mean",
-                "since_step": int(self.prune_events[-1]["step"])}
+        chosen = self.choice is not None
+        return {"design": self.final_phase_design().tolist(), "source": "chosen" if chosen else "mean",
+                "since_step": int(self.choice["step"] if chosen else self.prune_events[-1]["step"])}
 
     def final_phase_design(self) -> np.ndarray:
         """The one design of the final phase: the chosen one, or the survivor's mean (clipped)."""

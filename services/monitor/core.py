@@ -51,6 +51,21 @@ def _finite(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def final_design_of(dist: dict | None) -> dict | None:
+    """The one design the final phase trains on (final_phase fix or choose) in a distribution
+    state, named and labelled, or None. A line replayed from distribution.jsonl is not validated
+    like a bus message, so anything malformed gives None rather than a wrong number."""
+    final = dist.get("final_design") if isinstance(dist, dict) else None
+    if not isinstance(final, dict) or final.get("source") not in FINAL_SOURCE_LABELS:
+        return None
+    names = list((dist.get("space") or {}).get("names") or [])
+    design = [_finite(x) for x in final.get("design") or []]
+    if len(design) != len(names) or None in design or _finite(final.get("since_step")) is None:
+        return None
+    return {"design": design, "named": dict(zip(names, design)), "source": final["source"],
+            "source_label": FINAL_SOURCE_LABELS[final["source"]], "since_step": int(final["since_step"])}
+
+
 class MonitorState:
     """Everything a monitor shows about one run, built from events; see module doc."""
 
@@ -235,17 +250,7 @@ class MonitorState:
         return [d for d in self.designs if d["epoch"] > last_epoch - DESIGN_EPOCHS]
 
     def _final_design(self) -> dict | None:
-        """The one design the final phase trains on (final_phase fix or choose), named, or None."""
-        final = self.dist.get("final_design") if self.dist else None
-        names = list(self.dist["space"]["names"]) if self.dist else []
-        # a replayed distribution.jsonl line is not validated like a bus message: show nothing odd
-        if not isinstance(final, dict) or final.get("source") not in FINAL_SOURCE_LABELS:
-            return None
-        design = [_finite(x) for x in final.get("design") or []]
-        if len(design) != len(names) or None in design or _finite(final.get("since_step")) is None:
-            return None
-        return {"design": design, "named": dict(zip(names, design)), "source": final["source"],
-                "source_label": FINAL_SOURCE_LABELS[final["source"]], "since_step": int(final["since_step"])}
+        return final_design_of(self.dist)
 
     def _phase_label(self) -> str:
         if self.dist is None:

@@ -9,6 +9,7 @@ every figure names the run(s) it came from.
 from __future__ import annotations
 
 import math
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from coaegis.common.config import ConfigError, config_from_dict
-from coaegis.services.monitor.core import ellipse
+from coaegis.services.monitor.core import ellipse, final_design_of
 from coaegis.services.report.data import RunData
 
 DPI = 100
@@ -50,8 +51,26 @@ def axis_label(name: str, unit: str | None) -> str:
     return f"{name} [{unit}]" if unit else name
 
 
+FOOTER_POINTS = 7
+FOOTER_CHARS_PER_INCH = 17
+"""Characters of the footer's 7-point type per inch of figure width: about 0.53 em a character,
+rounded down so a line of run ids never runs past the right edge."""
+
+
+def footer_lines(fig: Figure, text: str) -> list[str]:
+    """The footer's text broken into lines that fit the figure's width (at word boundaries)."""
+    width = max(20, int(fig.get_figwidth() * FOOTER_CHARS_PER_INCH))
+    return textwrap.wrap(text, width=width, break_long_words=False, break_on_hyphens=False) or [""]
+
+
+def footer_height(fig: Figure, text: str) -> float:
+    """Height of the footer as a fraction of the figure's height (line spacing 1.2, margin included)."""
+    return (len(footer_lines(fig, text)) * 1.2 * FOOTER_POINTS + 2.0) / (fig.get_figheight() * 72.0)
+
+
 def _footer(fig: Figure, text: str) -> None:
-    fig.text(0.01, 0.005, text, fontsize=7, color="0.35", ha="left", va="bottom", wrap=True)
+    fig.text(0.01, 0.005, "\n".join(footer_lines(fig, text)), fontsize=FOOTER_POINTS, color="0.35",
+             ha="left", va="bottom", linespacing=1.2)
 
 
 # --- reward curves ---------------------------------------------------------------------------
@@ -122,13 +141,18 @@ def complete_until(run: RunData) -> float:
 def reward_figure(runs: list[RunData]) -> Figure:
     """Smoothed mean episode return vs steps (run_curve); runs of the same case and mode are
     aggregated over seeds (mean line, ±1 standard deviation band), each mode in its own colour."""
-    fig = Figure(figsize=REWARD_SIZE, dpi=DPI)
-    ax = fig.add_axes((0.09, 0.14, 0.88, 0.78))
     groups: dict[tuple[str, str], list[tuple[RunData, np.ndarray, np.ndarray]]] = defaultdict(list)
     for run in runs:
         curve = run_curve(run)
         if curve is not None and curve[0].size:
             groups[(run.case, run.mode)].append((run, *curve))
+    windows = sorted({smoothing_rounds(r) for ms in groups.values() for r, _, _ in ms})
+    footer = f"smoothing: {'/'.join(map(str, windows)) or '?'} PPO updates; runs: " + "; ".join(r.run_id for r in runs)
+    fig = Figure(figsize=REWARD_SIZE, dpi=DPI)
+    # the axes stand on the footer: a study's list of run ids takes several lines, and the
+    # tick labels and the x-axis label need about 0.1 of the height below the axes
+    bottom = max(0.14, footer_height(fig, footer) + 0.1)
+    ax = fig.add_axes((0.09, bottom, 0.88, 0.92 - bottom))
     cases = sorted({case for case, _ in groups})
     for i, ((case, mode), members) in enumerate(sorted(groups.items())):
         colour = MODE_COLOURS.get(mode, COMPONENT_COLOURS[i % len(COMPONENT_COLOURS)])
@@ -149,14 +173,12 @@ def reward_figure(runs: list[RunData]) -> Figure:
         ax.plot(grid, mean, color=colour, lw=2, label=label + " (mean)")
         ax.fill_between(grid, mean - std, mean + std, color=colour, alpha=0.25, lw=0, label=f"{mode} ±1 std")
     ax.set_xlabel("environment steps")
-    windows = sorted({smoothing_rounds(r) for ms in groups.values() for r, _, _ in ms})
     ax.set_ylabel(f"mean episode return (episodes of the last {SMOOTHING_EPOCHS} outer iterations)")
     ax.set_title(f"Reward curve — case {', '.join(cases) or '?'}")
     ax.grid(True, alpha=0.3)
     if groups:
         ax.legend(loc="lower right", fontsize=9)
-    _footer(fig, f"smoothing: {'/'.join(map(str, windows)) or '?'} PPO updates; runs: "
-            + "; ".join(r.run_id for r in runs))
+    _footer(fig, footer)
     return fig
 
 
@@ -195,12 +217,13 @@ def landscape_figure(run: RunData, index: int) -> Figure:
     fig = Figure(figsize=landscape_size(d), dpi=DPI)
     step = int(state["step"])
     designs = designs_for(run, index)
+    final = final_design_of(state)
     returns = np.array([x["return"] for x in designs]) if designs else np.zeros(0)
     vmin, vmax = (np.percentile(returns, [5, 95]) if returns.size else (0.0, 1.0))
     if vmax <= vmin:
         vmax = vmin + 1.0
     if d == 1:
-        _landscape_1d(fig, state, designs, returns, (vmin, vmax), axis_label(names[0], units[0]))
+        _landscape_1d(fig, state, designs, returns, (vmin, vmax), axis_label(names[0], units[0]), final)
         _footer(fig, f"run: {run.label}")
         return fig
     pairs = [(0, 1)] if d == 2 else [(j, i) for i in range(1, d) for j in range(i)]
@@ -239,6 +262,10 @@ def landscape_figure(run: RunData, index: int) -> Figure:
             if tag:
                 ax.annotate(tag, (m2[0], m2[1]), xytext=(5, 5), textcoords="offset points", fontsize=8,
                             color=colour, alpha=max(alpha, 0.7))
+        if final is not None:  # the final phase's one design, a star over everything else (as in the monitor)
+            ax.plot([final["design"][xi]], [final["design"][yi]], "*", color="#111827", ms=15, zorder=4,
+                    label=f"final design ({final['source_label']})")
+            ax.legend(loc="upper right", fontsize=8)
         ax.set_xlim(space["lower"][xi], space["upper"][xi])
         ax.set_ylim(space["lower"][yi], space["upper"][yi])
         ax.set_xlabel(axis_label(names[xi], units[xi]))
@@ -250,14 +277,22 @@ def landscape_figure(run: RunData, index: int) -> Figure:
         cax.set_axis_off()
     n_live = sum(1 for c in state["components"] if c.get("live", True))
     fig.suptitle(f"Design distribution at step {step:,} ({state['phase']}, {state['mode']}): {n_live} live "
-                 f"component(s), {len(designs)} sampled designs\n1σ (thick) and 2σ (thin) ellipses, × means",
-                 fontsize=10)
+                 f"component(s), {len(designs)} sampled designs\n1σ (thick) and 2σ (thin) ellipses, × means"
+                 + _final_caption(final, names), fontsize=10)
     _footer(fig, f"run: {run.label}")
     return fig
 
 
+def _final_caption(final: dict | None, names: list[str]) -> str:
+    """The suptitle's line naming the final phase's design, as the monitor names it."""
+    if final is None:
+        return ""
+    design = ", ".join(f"{n} {v:.4g}" for n, v in zip(names, final["design"]))
+    return f"; ★ final design ({final['source_label']}): {design}, since step {final['since_step']:,}"
+
+
 def _landscape_1d(fig: Figure, state: dict, designs: list[dict], returns: np.ndarray, limits: tuple[float, float],
-                  label: str) -> None:
+                  label: str, final: dict | None = None) -> None:
     """One design parameter: the sampled designs against their returns, and each component's
     mean (×) with its 1σ and 2σ bands (live solid, pruned here dashed, pruned earlier faint)."""
     space, step = state["space"], int(state["step"])
@@ -281,13 +316,18 @@ def _landscape_1d(fig: Figure, state: dict, designs: list[dict], returns: np.nda
         ax.axvline(mean, color=colour, ls="-" if live else "--", alpha=alpha, lw=1.4, zorder=2)
         ax.annotate(f"c{c['id']}" + ("" if live else " pruned"), (mean, 1.0), xycoords=("data", "axes fraction"),
                     xytext=(3, -12), textcoords="offset points", fontsize=8, color=colour, alpha=max(alpha, 0.6))
+    if final is not None:
+        ax.plot([final["design"][0]], [1.0], "*", color="#111827", ms=15, zorder=4, clip_on=False,
+                transform=ax.get_xaxis_transform(), label=f"final design ({final['source_label']})")
+        ax.legend(loc="upper right", fontsize=8)
     ax.set_xlim(space["lower"][0], space["upper"][0])
     ax.set_xlabel(label)
     ax.set_ylabel("episode return")
     ax.grid(True, alpha=0.25)
     n_live = sum(1 for c in state["components"] if c.get("live", True))
     fig.suptitle(f"Design distribution at step {step:,} ({state['phase']}, {state['mode']}): {n_live} live "
-                 f"component(s), {len(designs)} sampled designs\nmeans (lines) with 1σ and 2σ bands", fontsize=10)
+                 f"component(s), {len(designs)} sampled designs\nmeans (lines) with 1σ and 2σ bands"
+                 + _final_caption(final, state["space"]["names"]), fontsize=10)
 
 
 # --- pitch-plunge-flap -------------------------------------------------------------------------
