@@ -300,10 +300,14 @@ def test_paired_comparison_by_hand():
     assert aggregate.paired(records[:1], "gmm", "uniform")["sem"] is None
 
 
+def fake_landscape(p75: float) -> dict:
+    return {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
+            "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
+
+
 def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("n_env=8",)) -> Path:
     path.mkdir(parents=True)
-    land = {"scored_points": 4, "best": {"index": 0, "design": {"k": 1.0, "c": 0.0}, "mean": p75 + 50, "sem": 5.0},
-            "p75": p75, "median": p75 - 50, "min": p75 - 100, "max": p75 + 50}
+    land = fake_landscape(p75)
     (path / "sweep.json").write_text(json.dumps({"case": case, "total_steps": total_steps, "set": list(sets),
                                                  "seeds": [0], "episodes": 4, "landscape": land}))
     return path
@@ -313,6 +317,12 @@ def fake_sweep_dir(path: Path, case="smd", total_steps=4096, p75=-500.0, sets=("
     (["--sweep", "SWEEP"], "--sweep: needs --evaluate"),
     (["--sweep", "OTHER_CASE", "--evaluate", "4"], "--sweep: the sweep is of case 'ppf'"),
     (["--sweep", "MISSING", "--evaluate", "4"], "--sweep: .* has no readable sweep.json"),
+    (["--retrain", "gmm"], "--retrain: needs --sweep"),
+    (["--sweep", "SWEEP", "--evaluate", "4", "--retrain", "fixed"], "--retrain: mode 'fixed' has no design of its own"),
+    (["--sweep", "SWEEP", "--evaluate", "4", "--retrain", "uniform"],
+     r"--retrain: mode 'uniform' is not among the study's --modes \(gmm\)"),
+    (["--sweep", "SWEEP", "--evaluate", "4", "--retrain", "gmn"], "--retrain: unknown mode 'gmn'"),
+    (["--sweep", "SWEEP", "--evaluate", "4", "--retrain", ","], "--retrain: give at least one of"),
 ])
 def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, message):
     import re
@@ -410,6 +420,32 @@ def test_co_designs_final_designs_are_retrained_before_uniforms(tmp_path):
         "smd-uniform-s0-on-s0", "smd-uniform-s0-on-s3"]
     assert {one.seeds for _, _, one in planned} == {(0,), (3,)} and all(one.modes == ("fixed",)
                                                                          for _, _, one in planned)
+
+
+def test_retrain_names_whose_designs_are_retrained_and_study_md_says_whose_are_not(tmp_path):
+    """--retrain uniform plans uniform's retrainings only (each is a full run per sweep seed, so a
+    user may judge one mode's designs); without it both modes the study has are retrained."""
+    from coaegis.services.study import markdown, retrain
+    from coaegis.services.study.cli import retrain_modes
+
+    spec = StudySpec(case="smd", seeds=(0,), modes=("gmm", "uniform"), total_steps=4096, sets=("n_env=8",))
+    assert retrain_modes(None, spec, None) == ("gmm", "uniform")
+    assert retrain_modes(None, dataclasses.replace(spec, modes=("uniform", "fixed")), None) == ("uniform",)
+    assert retrain_modes("uniform", spec, "SWEEP") == ("uniform",)
+    runs = plan(spec, tmp_path)
+    summary = {"best_eval_return": -400.0, "best_design": {"k": 0.5, "c": 0.1}, "wall_time_s": 1.0,
+               "total_steps": 4096, "final_components": [{}]}
+    records = [aggregate.run_record(run, summary, "skipped") for run in runs]
+    landscape = {"seeds": [0], "total_steps": 2048, "set": ["n_env=8"]}
+    planned = retrain.plan_retrains(spec, records, tmp_path, landscape, ("uniform",))
+    assert [run.run_dir.name for _, run, _ in planned] == ["smd-uniform-s0-on-s0"]
+    (uniform,) = [r for r in records if r["mode"] == "uniform"]
+    uniform["retrain"] = {"episodes": 4, "seeds": 1, "mean": -420.0, "sem": 3.0, "near_optimal": True}
+    land = {**fake_landscape(-500.0), "dir": "../sweep", "seeds": [0], "total_steps": 2048,
+            "retrained_modes": ["uniform"]}
+    md = markdown.render({**aggregate.aggregate(spec, runs, records), "sweep": land,
+                          "near_optimal": retrain.near_optimal_counts(records, spec.modes)})
+    assert "- uniform: 1 of 1 near-optimal" in md and "- gmm: not retrained (`--retrain uniform`)" in md
 
 
 def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):

@@ -33,8 +33,12 @@ def parser() -> argparse.ArgumentParser:
                    help="also fly each finished run's best design on N fresh episodes, the same for every run "
                         "(coaegis evaluate; cached in DIR/evaluations); 0: off (default)")
     p.add_argument("--sweep", metavar="SWEEP_DIR",
-                   help="with --evaluate: retrain every gmm and uniform run's best design in fixed mode as the sweep "
-                        "trained its points (its seeds, steps and --set) and judge it near-optimal against it")
+                   help="with --evaluate: retrain every gmm and uniform run's (or --retrain's) best design in fixed "
+                        "mode as the sweep trained its points (its seeds, steps and --set) and judge it near-optimal "
+                        "against it")
+    p.add_argument("--retrain", metavar="MODES",
+                   help="with --sweep: whose best designs to retrain, a comma-separated subset of the study's gmm "
+                        "and uniform (default both; each retraining is a full fixed run per sweep seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar from the runs")
     add_env_options(p)
     return p
@@ -68,14 +72,31 @@ def fresh_evaluation(run_dir: Path, cache: Path, episodes: int) -> dict:
     return {k: result[k] for k in ("episodes", "mean", "sem")}
 
 
+def retrain_modes(text: str | None, spec: StudySpec, sweep: str | None) -> tuple[str, ...]:
+    """The modes whose best designs --sweep retrains: --retrain's, checked, or the study's gmm and
+    uniform. Mode fixed flies the design it is given, so it has no found design to judge."""
+    if text is None:
+        return tuple(m for m in retrain.RETRAIN_MODES if m in spec.modes)
+    if not sweep:
+        raise StudyError("--retrain: needs --sweep (the retrained designs are judged against a sweep)")
+    modes = parse_modes(text, "--retrain")
+    for m in modes:
+        if m not in retrain.RETRAIN_MODES:
+            raise StudyError(f"--retrain: mode {m!r} has no design of its own to judge "
+                             f"(choose from {', '.join(retrain.RETRAIN_MODES)})")
+        if m not in spec.modes:
+            raise StudyError(f"--retrain: mode {m!r} is not among the study's --modes ({', '.join(spec.modes)})")
+    return modes
+
+
 def judge_designs(spec: StudySpec, records: list[dict], landscape: dict, out: Path, workers: int,
-                  parallel: int, progress: bool, echo) -> int:
-    """Retrain each finished gmm/uniform run's best design alone as the sweep trained its points
-    (its seeds, steps and --set; resumable, in DIR/retrain) and add its fresh score and
-    near-optimal verdict to the run's record as "retrain"."""
+                  parallel: int, progress: bool, echo, modes: tuple[str, ...] = retrain.RETRAIN_MODES) -> int:
+    """Retrain each finished run of `modes` (gmm, uniform) alone at its best design as the sweep
+    trained its points (its seeds, steps and --set; resumable, in DIR/retrain) and add its fresh
+    score and near-optimal verdict to the run's record as "retrain"."""
     from coaegis.services.report.evaluate import EvaluateError, cached_reevaluate
 
-    planned = retrain.plan_retrains(spec, records, out, landscape)
+    planned = retrain.plan_retrains(spec, records, out, landscape, modes)
     try:
         states = {run.run_dir: run_state(run) for _, run, _ in planned}
     except StudyError as exc:
@@ -131,6 +152,7 @@ def run_study(argv: list[str]) -> int:
             if not args.evaluate:
                 raise StudyError("--sweep: needs --evaluate N (the retrained designs are scored on fresh episodes)")
             landscape = retrain.load_landscape(Path(args.sweep), spec)
+        judged_modes = retrain_modes(args.retrain, spec, args.sweep)
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -166,14 +188,15 @@ def run_study(argv: list[str]) -> int:
                 except EvaluateError as exc:
                     evaluation_notes.append(f"not evaluated on fresh episodes: {exc}")
     if landscape is not None:
-        code = judge_designs(spec, records, landscape, out, workers, args.parallel, progress, echo)
+        code = judge_designs(spec, records, landscape, out, workers, args.parallel, progress, echo, judged_modes)
         if code:
             return code
     result = aggregate.aggregate(spec, runs, records)
     if landscape is not None:
         from coaegis.services.report.evaluate import path_from
 
-        result["sweep"] = {**landscape, "dir": path_from(out, landscape["dir"])}  # as the study names it
+        result["sweep"] = {**landscape, "dir": path_from(out, landscape["dir"]),  # as the study names it
+                           "retrained_modes": list(judged_modes)}
         result["near_optimal"] = retrain.near_optimal_counts(records, spec.modes)
     finished = [r.run_dir for r, rec in zip(runs, records) if rec["status"] == "finished"]
     result["figures"], result["notes"] = write_report(finished, out) if finished else ([], ["no finished run"])

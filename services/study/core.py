@@ -72,13 +72,13 @@ def seed_range(n: int, first: int = 0) -> tuple[int, ...]:
     return tuple(range(first, first + n))
 
 
-def parse_modes(text: str) -> tuple[str, ...]:
+def parse_modes(text: str, option: str = "--modes") -> tuple[str, ...]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
     if not modes:
-        raise StudyError(f"--modes: give at least one of {', '.join(MODES)}")
+        raise StudyError(f"{option}: give at least one of {', '.join(MODES)}")
     for m in modes:
         if m not in MODES:
-            raise StudyError(f"--modes: unknown mode {m!r} (choose from {', '.join(MODES)})")
+            raise StudyError(f"{option}: unknown mode {m!r} (choose from {', '.join(MODES)})")
     return tuple(dict.fromkeys(modes))
 
 

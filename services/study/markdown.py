@@ -101,6 +101,9 @@ def render(study: dict) -> str:
                              f"{t['sem']:.1f} | {'yes' if t['near_optimal'] else 'no'} |")
         lines += [""] + [f"- {mode}: {c['near_optimal']} of {c['judged']} near-optimal"
                          for mode, c in study["near_optimal"].items() if c["judged"]]
+        retrained = land.get("retrained_modes")
+        skipped = [m for m in ("gmm", "uniform") if m in study["modes"] and retrained is not None and m not in retrained]
+        lines += [f"- {mode}: not retrained (`--retrain {','.join(retrained)}`)" for mode in skipped]
     lines += ["", "## Figures", ""]
     lines += [f"- [`{f['file']}`]({f['file']}) — {f['caption']}" for f in study.get("figures", [])] or ["- none"]
     failed = [r for r in runs if r["status"] != "finished"]

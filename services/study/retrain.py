@@ -19,6 +19,10 @@ from coaegis.common.config import OUTER_LOOP_FIELDS
 from coaegis.services.study.core import StudyError, StudySpec, config_differences, plan
 from coaegis.services.sweep.core import design_text, near_optimal, point_score
 
+RETRAIN_MODES = ("gmm", "uniform")
+"""The modes whose final designs are found by the run, so can be judged; gmm first, since a
+study stopped among its retrainings should have co-design's verdicts."""
+
 
 def load_landscape(sweep_dir: Path, spec: StudySpec) -> dict:
     """The sweep's landscape with the training settings of its points (total_steps, set), refused
@@ -65,7 +69,7 @@ def _check_trained_alike(sweep_dir: Path, sweep: dict, spec: StudySpec, seeds: l
 
 
 def plan_retrains(spec: StudySpec, records: list[dict], out: Path, landscape: dict,
-                  modes=("gmm", "uniform")) -> list[tuple]:
+                  modes: tuple[str, ...] = RETRAIN_MODES) -> list[tuple]:
     """(record, its retraining run, the one-run spec of its command line) for every finished run
     of `modes` and every seed of the sweep: mode fixed at the run's best design (repr-exact),
     trained as the sweep trained its points (its seeds, steps and --set). In the order of
