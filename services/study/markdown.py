@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from coaegis.services.study.retrain import RETRAIN_MODES
+
 
 def _num(x, spec: str = ".2f") -> str:
     return "–" if x is None else format(x, spec)
@@ -102,7 +104,7 @@ def render(study: dict) -> str:
         lines += [""] + [f"- {mode}: {c['near_optimal']} of {c['judged']} near-optimal"
                          for mode, c in study["near_optimal"].items() if c["judged"]]
         retrained = land.get("retrained_modes")
-        skipped = [m for m in ("gmm", "uniform") if m in study["modes"] and retrained is not None and m not in retrained]
+        skipped = [m for m in RETRAIN_MODES if m in study["modes"] and retrained is not None and m not in retrained]
         lines += [f"- {mode}: not retrained (`--retrain {','.join(retrained)}`)" for mode in skipped]
     lines += ["", "## Figures", ""]
     lines += [f"- [`{f['file']}`]({f['file']}) — {f['caption']}" for f in study.get("figures", [])] or ["- none"]
