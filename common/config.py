@@ -92,6 +92,12 @@ class RunConfig:
     matches the choice to the policy, as mode=uniform's best-of-N_design LHS designs is. With
     final_phase="choose" the choice is made after the last prune instead (final_phase).
     0: the means alone (Algorithm 1)."""
+    final_pruned: bool = False
+    """mode=gmm's final choice also flies every pruned component's mean, where its prune left it,
+    by the final policy on final_episodes episodes (the seeds the other candidates meet), and the
+    run's best design may be one of them. A prune is decided on a few episodes under the policy of
+    its moment; this judges it again with the policy the design will be flown by. False: the live
+    components' means and their final_candidates draws alone."""
     final_episodes: int = 0
     """Episodes per candidate of the final choice: each mean and final_candidates design (gmm),
     each of the N_design LHS designs (uniform), the one design (fixed), and final_phase="choose"'s
@@ -155,6 +161,8 @@ class RunConfig:
         need(self.final_phase in FINAL_PHASES, "final_phase", f"must be one of {', '.join(FINAL_PHASES)}")
         need(self.final_phase != "choose" or self.final_candidates >= 1, "final_candidates",
              "must be >= 1 with final_phase=choose (it chooses among the survivor's mean and these draws)")
+        need(not (self.final_pruned and self.final_phase == "choose"), "final_pruned",
+             "cannot be set with final_phase=choose (the design chosen after the last prune is the run's)")
         need(self.outer_weights in OUTER_WEIGHTS, "outer_weights", f"must be one of {', '.join(OUTER_WEIGHTS)}")
         need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
         need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")
@@ -241,8 +249,8 @@ class RunConfig:
 # at one preset stands for one made at another that differs only in these.
 OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune_min_length", "prune_min_return",
                      "eval_max_batches", "eval_max_episodes", "eval_z", "eval_margin", "final_candidates",
-                     "final_episodes", "final_phase", "design_lr", "design_steps_per_update", "outer_weights",
-                     "init_std_fraction")
+                     "final_pruned", "final_episodes", "final_phase", "design_lr", "design_steps_per_update",
+                     "outer_weights", "init_std_fraction")
 
 
 def _type_name(tp: Any) -> str:

@@ -360,13 +360,15 @@ def _design_map(obj: dict, field: str) -> dict:
 def _decode_final_report(m: dict) -> dict:
     report = {"components": _list(m, "components"), "best_design": _design_map(m, "best_design"),
               "best_eval_return": _float(m, "best_eval_return"), "eval_steps": _int(m, "eval_steps")}
-    if "candidates" in m:  # the designs drawn for the final choice (final_candidates)
-        candidates = _list(m, "candidates", 10_000)
-        for c in candidates:
-            if not isinstance(c, dict):
-                raise MessageError("bad_type", "candidates: each must be a map")
-            _design_map(c, "design"), _int(c, "component"), _float(c, "eval_return")
-        report["candidates"] = candidates
+    # the designs drawn for the final choice (final_candidates), the pruned components' means (final_pruned)
+    for field in ("candidates", "pruned_candidates"):
+        if field in m:
+            candidates = _list(m, field, 10_000)
+            for c in candidates:
+                if not isinstance(c, dict):
+                    raise MessageError("bad_type", f"{field}: each must be a map")
+                _design_map(c, "design"), _int(c, "component"), _float(c, "eval_return")
+            report[field] = candidates
     if "choice" in m:  # final_phase = "choose": the design fixed after the last prune, and what it was chosen from
         choice = _map(m, "choice")
         _design_map(choice, "design"), _float(choice, "eval_return"), _int(choice, "step")

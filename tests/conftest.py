@@ -14,7 +14,8 @@ def short_run(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def final_choice_run(tmp_path_factory):
-    """The reference study with final_candidates=6 and final_episodes=6, which act only on the
-    final evaluation, run once per test session."""
+    """The reference study with final_candidates=6, final_pruned=true and final_episodes=6,
+    which act only on the final evaluation, run once per test session."""
     run_dir = tmp_path_factory.mktemp("runs") / "candidates"
-    return run_dir, run_short(run_dir, extra=("--set", "final_candidates=6", "--set", "final_episodes=6"))
+    return run_dir, run_short(run_dir, extra=("--set", "final_candidates=6", "--set", "final_pruned=true",
+                                              "--set", "final_episodes=6"))

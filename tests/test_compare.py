@@ -24,7 +24,7 @@ def prune_events(run_dir):
 
 
 def test_options_that_act_only_at_the_end_leave_every_update_identical(short_run, final_choice_run, tmp_path):
-    """final_candidates and final_episodes change only the final evaluation: against the
+    """final_candidates, final_pruned and final_episodes change only the final evaluation: against the
     reference run of the same seed, every update and every prune is the same."""
     (ref_dir, _), (choice_dir, _) = short_run, final_choice_run
     result = compare_runs(load_run(choice_dir), load_run(ref_dir))

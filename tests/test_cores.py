@@ -799,6 +799,54 @@ def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared
         build_config("smd", overrides={"final_episodes": -2})
 
 
+def test_final_pruned_judges_every_pruned_component_again_by_the_final_policy():
+    """final_pruned: the final choice also flies each pruned component's mean, where its prune
+    left it, on the final_episodes seeds the live means meet; a prune that dropped the design
+    the final policy flies best is undone in the run's best design, and a pruned mean that flies
+    worse is not chosen."""
+    def pruned_wrongly(**overrides):
+        core = gmm_core(final_episodes=3, **overrides)
+        means = {k["id"]: core.space.clip(np.array(k["mean"])) for k in core.mixture.components()}
+        nearest = min(means, key=lambda c: -synthetic_return(means[c]))
+        # a prune of half the components that drops the one nearest TARGET (it scored worst)
+        scores = {c: (-1e9 if c == nearest else synthetic_return(m)) for c, m in means.items()}
+        dropped = core.mixture.prune(scores, 0.5, step=100)
+        assert nearest in dropped and len(dropped) == len(means) // 2
+        return core, means, nearest, dropped
+
+    core, means, nearest, dropped = pruned_wrongly()
+    request, plain = final_evaluation(core, by_design)
+    assert "pruned_candidates" not in plain and request["n_items"] == 4 * (4 + 3)  # off: the live means alone
+    assert plain["best_design"] != dict(zip(core.space.names, means[nearest].tolist()))
+
+    core, means, nearest, dropped = pruned_wrongly(final_pruned=True)
+    request, report = final_evaluation(core, by_design)
+    assert request["n_items"] == 4 * (4 + 3) + len(dropped) * 3
+    pruned = report["pruned_candidates"]
+    assert sorted(c["component"] for c in pruned) == sorted(dropped)
+    for c in pruned:  # each pruned mean, flown as it stood at its prune
+        np.testing.assert_allclose(core.space.from_mapping(c["design"]), means[c["component"]])
+        assert c["eval_return"] == pytest.approx(synthetic_return(means[c["component"]]))
+    assert report["best_design"] == dict(zip(core.space.names, means[nearest].tolist()))
+    assert report["best_eval_return"] == pytest.approx(synthetic_return(means[nearest]))
+    # common random numbers: the pruned means meet the 3 seeds every live mean meets
+    final_seeds = request["seeds"][4:7]
+    for g in np.split(request["seeds"][4 * 7:], len(dropped)):
+        np.testing.assert_array_equal(g, final_seeds)
+
+    # a pruned mean that flies worse than the live ones is listed but not chosen
+    def pruned_crash(groups):
+        return np.concatenate([np.full(len(d), -1e6) if what == "pruned" else [synthetic_return(x) for x in d]
+                               for what, _, d in groups])
+
+    core, *_ = pruned_wrongly(final_pruned=True)
+    _, report = final_evaluation(core, pruned_crash)
+    assert len(report["pruned_candidates"]) == len(dropped)
+    assert report["best_eval_return"] == max(c["mean_eval_return"] for c in report["components"])
+    with pytest.raises(ConfigError, match="final_pruned.*final_phase=choose"):
+        build_config("smd", overrides={"final_pruned": True, "final_phase": "choose", "final_candidates": 2})
+
+
 @pytest.mark.parametrize("mode", ["uniform", "gmm"])
 def test_an_optimiser_restored_from_a_checkpoint_draws_what_it_would_have_drawn(mode):
     """The Latin hypercubes draw from children spawned off the generator's seed sequence, a count

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
 from coaegis.services.report.evaluate import episode_seeds, prepare, reevaluate
@@ -154,19 +155,29 @@ def test_evaluate_refuses_a_design_it_cannot_fly_before_flying_anything(short_ru
 
 def test_a_run_with_final_candidates_chooses_among_them_and_its_score_reproduces(final_choice_run):
     """final_candidates: the run's final evaluation also flies designs drawn from each live
-    component (final_episodes: each on 6 episodes); summary.json lists them, the best design is
-    the best of the means and them, and its score is what the final policy earns on the final
-    evaluation's 6 episodes."""
+    component, and final_pruned each pruned component's mean (final_episodes: each on 6
+    episodes); summary.json lists them, the best design is the best of the means and them, and
+    a score is what the final policy earns on the final evaluation's 6 episodes."""
     run_dir, summary = final_choice_run
     drawn = summary["final_candidates"]
     live = summary["final_components"]
     assert len(drawn) == 6 * len(live) and {c["component"] for c in drawn} == {c["id"] for c in live}
-    scores = [c["mean_eval_return"] for c in live] + [c["eval_return"] for c in drawn]
+    # final_pruned: every pruned component's mean, where its prune left it, is a candidate too
+    last = json.loads((run_dir / "distribution.jsonl").read_text().splitlines()[-1])
+    dead = {c["id"]: c["mean"] for c in last["components"] if not c["live"]}
+    pruned = summary["final_pruned_candidates"]
+    assert dead and sorted(c["component"] for c in pruned) == sorted(dead)
+    for c in pruned:
+        np.testing.assert_allclose(list(c["design"].values()), dead[c["component"]])
+    scores = [c["mean_eval_return"] for c in live] + [c["eval_return"] for c in drawn + pruned]
     assert summary["best_eval_return"] == max(scores)
     seeds = np.array([slot_seed(0, j, EVAL_STREAM, 2) for j in range(6)], np.uint64)  # after two prunes
     again = reevaluate(run_dir, seeds=seeds, prepared=prepare(run_dir))
     assert again["design"] == summary["best_design"]
     np.testing.assert_allclose(again["mean"], summary["best_eval_return"], rtol=1e-4)
+    worst = min(pruned, key=lambda c: c["eval_return"])  # a pruned mean's score reproduces as well
+    again = reevaluate(run_dir, seeds=seeds, prepared=prepare(run_dir, design=worst["design"]))
+    np.testing.assert_allclose(again["mean"], worst["eval_return"], rtol=1e-4)
 
 
 def test_evaluate_choose_flies_the_design_the_policy_chooses_on_episodes_of_its_own(short_run, tmp_path):
@@ -208,6 +219,52 @@ def test_evaluate_choose_draws_a_uniform_runs_candidates_from_the_whole_space(sh
     for name, lo, hi in (("k", -1.0, 1.0), ("c", -1.0, 1.0)):  # the smd space
         strata = sorted(int((c["design"][name] - lo) / (hi - lo) * 5) for c in drawn)
         assert strata == [0, 1, 2, 3, 4]
+
+
+def test_evaluate_choose_pruned_adds_every_pruned_mean_and_keeps_the_other_candidates(short_run, tmp_path):
+    """--choose-pruned: the pruned components' means, where their prunes left them, join the
+    candidates after the draws; the draws and their selection returns are those of --choose
+    alone (same draws, same selection episodes), so the two choices differ only by the pruned."""
+    run_dir, summary = short_run
+    last = json.loads((run_dir / "distribution.jsonl").read_text().splitlines()[-1])
+    dead = {c["id"]: c["mean"] for c in last["components"] if not c["live"]}
+    assert dead  # the short study prunes twice
+    with_pruned, alone = tmp_path / "with.json", tmp_path / "alone.json"
+    common = ("--episodes", "3", "--choose", "2", "--choose-episodes", "2")
+    result = evaluate(str(run_dir), *common, "--choose-pruned", "--json", str(with_pruned))
+    assert result.returncode == 0, result.stderr
+    assert evaluate(str(run_dir), *common, "--json", str(alone)).returncode == 0
+    [row], [plain] = json.loads(with_pruned.read_text()), json.loads(alone.read_text())
+    candidates, others = row["choice"]["candidates"], plain["choice"]["candidates"]
+    # the same designs; their returns agree to the float32 rounding of a larger policy batch
+    assert [(c["source"], c["design"]) for c in candidates[:len(others)]] == [(c["source"], c["design"]) for c in others]
+    assert [c["selection_return"] for c in candidates[:len(others)]] == pytest.approx(
+        [c["selection_return"] for c in others], rel=1e-6)
+    added = candidates[len(others):]
+    assert [c["source"] for c in added] == ["pruned"] * len(dead)
+    assert sorted(c["component"] for c in added) == sorted(dead)
+    for c in added:  # each where its prune left it (the smd space holds them unclipped)
+        np.testing.assert_allclose([c["design"]["k"], c["design"]["c"]], dead[c["component"]])
+    picked = candidates[row["choice"]["chosen"]]
+    assert picked["selection_return"] == max(c["selection_return"] for c in candidates)
+    assert row["design"] == picked["design"]
+    assert "and its pruned components' means" in result.stdout
+
+
+def test_evaluate_choose_pruned_refuses_what_has_no_pruned_means(short_run, tmp_path):
+    run_dir, _ = short_run
+    result = evaluate(str(run_dir), "--choose-pruned")
+    assert result.returncode == 2 and "--choose-pruned: needs --choose" in result.stderr
+    uniform, damaged = tmp_path / "uniform", tmp_path / "damaged"
+    for copy in (uniform, damaged):
+        shutil.copytree(run_dir, copy)
+    config = uniform / "config.toml"
+    config.write_text(config.read_text().replace('mode = "gmm"', 'mode = "uniform"'))
+    (damaged / "distribution.jsonl").write_text('{"step": 0, "components": [{"id": 0, "live": false}]}\n')
+    result = evaluate(str(uniform), str(damaged), "--choose", "2", "--choose-pruned")
+    assert result.returncode == 2 and "nothing was flown" in result.stderr
+    assert f"{uniform}: --choose-pruned needs a mode=gmm run" in result.stderr
+    assert f"{damaged}: --choose-pruned: {damaged / 'distribution.jsonl'}: no last distribution state" in result.stderr
 
 
 def test_evaluate_choose_refuses_runs_and_values_it_cannot_use(short_run, tmp_path):

@@ -154,6 +154,14 @@ CHOICE = {"step": 184_320, "version": 90, "component": 3, "design": {"k": 0.61, 
                                         {"design": {"k": 0.61, "c": -0.2}, "eval_return": -12.5, "mean": False}]}
 
 
+def test_round_trip_of_a_final_report_with_pruned_candidates(samples):
+    """final_pruned: the pruned components' means flown in the final choice, each with its return."""
+    pruned = [{"component": 5, "design": {"k": 0.3, "c": 0.1}, "eval_return": -20.5}]
+    out = messages.decode("final_report", messages.encode("final_report", dict(samples["final_report"],
+                                                                               pruned_candidates=pruned)))
+    assert_same(out["pruned_candidates"], pruned, "final_report.pruned_candidates")
+
+
 def test_round_trip_of_a_final_report_with_a_choice(samples):
     report = dict(samples["final_report"], choice=CHOICE)
     out = messages.decode("final_report", messages.encode("final_report", report))
@@ -489,6 +497,11 @@ MALFORMED = [
       id="final_report-candidate-return-inf"),
     C("final_report", put("candidates", [{"component": -1, "design": {"k": 0.5}, "eval_return": 1.0}]),
       "out_of_range", id="final_report-candidate-negative-component"),
+    C("final_report", put("pruned_candidates", {"0": 1}), "bad_type", id="final_report-pruned-candidates-map"),
+    C("final_report", put("pruned_candidates", [{"component": 2, "design": {"k": NAN}, "eval_return": 1.0}]),
+      "non_finite", id="final_report-pruned-candidate-design-nan"),
+    C("final_report", put("pruned_candidates", [{"component": 2, "design": {"k": 0.5}}]), "bad_type",
+      id="final_report-pruned-candidate-no-return"),
     C("final_report", put("choice", [1]), "bad_type", id="final_report-choice-list"),
     C("final_report", put("choice", dict(CHOICE, eval_return=NAN)), "non_finite", id="final_report-choice-return-nan"),
     C("final_report", put("choice", dict(CHOICE, design={"k": INF})), "non_finite", id="final_report-choice-design-inf"),

@@ -373,7 +373,7 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
     other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "prune_min_length": 0.8,
              "prune_min_return": 50.0, "eval_max_episodes": 96,
              "eval_max_batches": 3, "eval_z": 1.5,
-             "eval_margin": 0.3, "final_candidates": 4, "final_episodes": 6,
+             "eval_margin": 0.3, "final_candidates": 4, "final_pruned": "true", "final_episodes": 6,
              "final_phase": "fix", "design_lr": 0.2, "design_steps_per_update": 2,
              "outer_weights": "raw", "init_std_fraction": 0.3}
     assert set(other) == set(OUTER_LOOP_FIELDS)

@@ -208,8 +208,8 @@ class OptimiserCore:
 
     def start_evaluation(self, workers: list[str], final: bool = False) -> dict:
         """Build the evaluation request: N_eval fresh designs per live component (and, at the end,
-        each component's mean design and its final_candidates designs, each on final_episodes
-        episodes), spread evenly over the live workers."""
+        each component's mean design and its final_candidates designs, and with final_pruned each
+        pruned component's mean, each on final_episodes episodes), spread evenly over the live workers."""
         n_eval, n_candidates = self.config.n_eval, self.config.final_candidates
         n_final = self.config.final_episodes or n_eval  # episodes per candidate of the final choice
         groups: list[tuple[str, int, np.ndarray]] = []  # (what, component, designs)
@@ -225,6 +225,10 @@ class OptimiserCore:
                     elif n_candidates:  # drawn only when asked, so that a run without them keeps its draws
                         _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
                         groups += [("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in candidates]
+            if final and self.config.final_pruned and self.choice is None:
+                # each pruned component's mean where its prune left it, judged again by the final policy
+                groups += [("pruned", k["id"], np.repeat(self.space.clip(np.array(k["mean"]))[None], n_final, axis=0))
+                           for k in self.mixture.components() if not k["live"]]
         elif self.mode == "uniform":
             for c, d in enumerate(self.space.latin_hypercube(self.config.n_design, self.np_rng)):
                 groups.append(("mean", c, np.repeat(d[None], n_final, axis=0)))
@@ -419,7 +423,8 @@ class OptimiserCore:
 
     def finish_final_evaluation(self) -> dict:
         """The end-of-run report: live components with their evaluated returns, the designs drawn for
-        the final choice (final_candidates) with theirs, and the best design of all the candidates."""
+        the final choice (final_candidates) and the pruned components' means (final_pruned) with
+        theirs, and the best design of all the candidates."""
         groups = self._group_returns()
         names = self.space.names
         components = []
@@ -435,6 +440,9 @@ class OptimiserCore:
             drawn = [{"component": k, "design": dict(zip(names, d[0].tolist())), "eval_return": r}
                      for w, k, d, r in groups if w == "candidate"]
             candidates += [(c["design"], c["eval_return"]) for c in drawn]
+            pruned = [{"component": k, "design": dict(zip(names, d[0].tolist())), "eval_return": r}
+                      for w, k, d, r in groups if w == "pruned"]
+            candidates += [(c["design"], c["eval_return"]) for c in pruned]
             if self.choice is not None:  # the design chosen after the last prune is the run's, whatever the mean scores
                 candidates = [(self.choice["design"], next(r for w, _, _, r in groups if w == "chosen"))]
         elif self.mode == "uniform":
@@ -455,6 +463,8 @@ class OptimiserCore:
                              "eval_steps": self.eval_steps}
         if self.mode == "gmm" and self.config.final_candidates and self.choice is None:
             self.final_report["candidates"] = drawn
+        if self.mode == "gmm" and self.config.final_pruned and self.choice is None:
+            self.final_report["pruned_candidates"] = pruned
         if self.choice is not None:
             self.final_report["choice"] = self.choice
         self.evaluation, self.evaluating, self.finished = None, False, True

@@ -271,6 +271,8 @@ class LearnerService:
                 "best_eval_return": report["best_eval_return"],
                 # final_candidates: the designs drawn for the final choice, each with its evaluation return
                 **({"final_candidates": report["candidates"]} if "candidates" in report else {}),
+                # final_pruned: every pruned component's mean, flown in the final choice with its return
+                **({"final_pruned_candidates": report["pruned_candidates"]} if "pruned_candidates" in report else {}),
                 # final_phase = "choose": the design chosen after the last prune, and its candidates
                 **({"final_phase_choice": report["choice"]} if "choice" in report else {}),
                 # the design optimiser's evaluation episodes, as a share of the training steps

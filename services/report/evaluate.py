@@ -11,7 +11,8 @@ e.g. runs trained with the ppf terminal penalty scored on the paper's reward. `-
 `--design-of RUN_DIR` flies each run's policy on another design than its own (a named design,
 "name=value,..." or another run's best design): whether a policy flies a design well is then
 told apart from whether the design is good. `--choose K` flies a run's policy on the design it
-chooses among its own and K more from the distribution it trained on (services/report/choose.py).
+chooses among its own and K more from the distribution it trained on (services/report/choose.py);
+`--choose-pruned` adds a gmm run's pruned components' means, as the run option final_pruned does.
 """
 
 from __future__ import annotations
@@ -123,6 +124,18 @@ def check_choosable(run_dir: str | Path, summary: dict, config: RunConfig) -> No
         raise EvaluateError(f"{run_dir}: summary.json has no final_components (id, mean, cov) to draw from")
 
 
+def check_prunable(run_dir: str | Path, config: RunConfig, case: CaseSpec) -> list:
+    """--choose-pruned: a gmm run's pruned components' means (choose.pruned_means)."""
+    from coaegis.services.report.choose import pruned_means
+
+    if config.mode != "gmm":
+        raise EvaluateError(f"{run_dir}: --choose-pruned needs a mode=gmm run (only a mixture prunes)")
+    try:
+        return pruned_means(run_dir, case)
+    except ValueError as exc:
+        raise EvaluateError(f"{run_dir}: --choose-pruned: {exc}") from None
+
+
 def reevaluate(run_dir: str | Path, episodes: int = 64, seed: int = 0, seeds: np.ndarray | None = None,
                prepared: tuple | None = None) -> dict:
     """Fly the finished run's best design on `episodes` fresh episodes (or on the episodes of
@@ -224,6 +237,9 @@ def main(argv: list[str] | None = None) -> None:
                             "and K Latin-hypercube designs (uniform)")
     p.add_argument("--choose-episodes", type=int, metavar="N",
                    help="--choose: selection episodes per candidate (default: the run's n_eval)")
+    p.add_argument("--choose-pruned", action="store_true",
+                   help="--choose, gmm runs: also every pruned component's mean where its prune left it (from "
+                        "distribution.jsonl), as the run option final_pruned does")
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.exit(2, f"error: --episodes: must be >= 2 (got {args.episodes})\n")
@@ -231,6 +247,8 @@ def main(argv: list[str] | None = None) -> None:
         p.exit(2, f"error: --choose: must be >= 1 (got {args.choose})\n")
     if args.choose_episodes is not None and (args.choose is None or args.choose_episodes < 1):
         p.exit(2, "error: --choose-episodes: needs --choose and must be >= 1\n")
+    if args.choose_pruned and args.choose is None:
+        p.exit(2, "error: --choose-pruned: needs --choose\n")
     from coaegis.services.cli import parse_set
 
     try:
@@ -246,26 +264,29 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     # Every directory is checked before any is flown, so one bad directory costs no flying time
     # and the message lists all of them.
-    prepared, errors = [], []
+    prepared, pruned, errors = [], [], []
     for run in args.runs:
         try:
             prepared.append(prepare(run, case_params, design))
             if args.choose is not None:
                 check_choosable(run, prepared[-1][0], prepared[-1][1])
+            if args.choose_pruned:
+                pruned.append(check_prunable(run, prepared[-1][1], prepared[-1][2]))
         except EvaluateError as exc:
             errors.append(str(exc))
     if errors:
         p.exit(2, "".join(f"error: {e}\n" for e in errors) + f"{len(errors)} of {len(args.runs)} run "
                "directories cannot be evaluated; nothing was flown\n")
     results = []
-    for run, ready in zip(args.runs, prepared):
+    for i, (run, ready) in enumerate(zip(args.runs, prepared)):
         choice = None
         if args.choose is not None:
             from coaegis.services.report.choose import choose_design
 
             summary, config, case, policy, _ = ready
             choice = choose_design(case, policy, summary, config.mode, args.choose,
-                                   args.choose_episodes or config.n_eval, config.seed)
+                                   args.choose_episodes or config.n_eval, config.seed,
+                                   pruned[i] if args.choose_pruned else ())
             ready = (summary, config, case, policy, choice.pop("design"))
             picked = choice["candidates"][choice["chosen"]]
             print(f"chose {_design_text(picked['design'])} ({picked['source']}) of {len(choice['candidates'])} "
@@ -280,8 +301,9 @@ def main(argv: list[str] | None = None) -> None:
         source = f"the best design of {args.design_of}" if args.design_of is not None else args.design
         print(f"Each policy flown on {source} in place of its run's own best design.\n")
     if args.choose is not None:
+        extra = ", and its pruned components' means," if args.choose_pruned else ""
         print(f"Each policy flown on the design it chose among its own and {args.choose} more drawn from the "
-              f"distribution it trained on, on {args.choose_episodes or 'n_eval'} selection episodes per "
+              f"distribution it trained on{extra} on {args.choose_episodes or 'n_eval'} selection episodes per "
               "candidate.\n")
     print(table(results))
     if args.json:
