@@ -21,7 +21,7 @@ from coaegis.services.runtime import EXIT_FATAL
 
 PR_SET_PDEATHSIG = 1
 MAX_RESTARTS = 3
-EARLY_EXIT_S = 10.0  # a child other than the lead that exits 0 this long before the lead is wrong
+EARLY_EXIT_S = 10.0  # a child other than the lead that exits 0 this long before the lead is wrong (unless finished)
 LEAD_GRACE_S = 20.0  # after the lead's clean exit, how long the others get to leave
 
 
@@ -125,8 +125,15 @@ class Supervisor:
         early = [c for c in self.children.values() if c is not lead and c.returncode() == 0 and lead.returncode() is None]
         if early and self.first_early is None:
             self.first_early = time.monotonic()
-        if failed or (early and time.monotonic() - self.first_early > EARLY_EXIT_S):
-            return Outcome(1, (failed or early)[0])
+        if failed:
+            return Outcome(1, failed[0])
+        if early and time.monotonic() - self.first_early > EARLY_EXIT_S:
+            if not self.finished():
+                return Outcome(1, early[0])
+            # The lead finished the run before the stop it sent, and is slow to leave (a loaded
+            # machine): the run is done, and stop() ends the lead if it outstays its grace.
+            if time.monotonic() - self.first_early > EARLY_EXIT_S + LEAD_GRACE_S:
+                return Outcome(0)
         if lead.returncode() == 0:
             deadline = time.monotonic() + LEAD_GRACE_S
             while time.monotonic() < deadline and any(c.returncode() is None for c in self.children.values()):
