@@ -15,7 +15,6 @@ winner's curse.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -45,10 +44,11 @@ def pruned_means(run_dir: str | Path, case: CaseSpec) -> list[tuple[str, int, np
     """("pruned", component id, clipped mean) for every component a gmm run pruned, its mean where
     the prune left it: from the last state of the run's distribution.jsonl (a pruned component's
     parameters are never updated again). Raises ValueError naming the file and what is wrong."""
+    from coaegis.services.monitor.replay import read_states
+
     path = Path(run_dir) / "distribution.jsonl"
     try:
-        last = json.loads(path.read_text().splitlines()[-1])
-        components = last["components"]
+        components = read_states(run_dir)[-1]["components"]
         out = [("pruned", int(c["id"]), case.design_space.clip(np.asarray(c["mean"], np.float64)))
                for c in components if not c["live"]]
     except (OSError, IndexError, ValueError, KeyError, TypeError) as exc:
