@@ -252,6 +252,10 @@ OUTER_LOOP_FIELDS = ("n_design", "n_freeze", "n_prune", "prune_fraction", "prune
                      "final_pruned", "final_episodes", "final_phase", "design_lr", "design_steps_per_update",
                      "outer_weights", "init_std_fraction")
 
+# RunConfig fields that only mode gmm reads: a uniform run trains and makes its final choice the
+# same whatever they are (tested), so a preset change in them leaves its runs usable.
+GMM_ONLY_FIELDS = ("final_pruned",)
+
 
 def _type_name(tp: Any) -> str:
     return tp if isinstance(tp, str) else getattr(tp, "__name__", str(tp))

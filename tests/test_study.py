@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -131,6 +132,22 @@ def test_a_fixed_run_made_at_other_outer_loop_settings_is_the_same_run_and_a_gmm
         run_state(fixed0)
     make_run_dir(gmm0, checkpoint=True, config=dataclasses.replace(gmm0.config, n_freeze=20))
     with pytest.raises(StudyError, match=f"n_freeze=20 there, {gmm0.config.n_freeze} here"):
+        run_state(gmm0)
+
+
+def test_a_uniform_run_made_at_another_final_pruned_is_the_same_run_and_a_gmm_one_is_not(tmp_path):
+    """final_pruned is read by mode gmm alone (GMM_ONLY_FIELDS; the test after the next flies it),
+    so the glider preset's switch to it leaves uniform runs made before it resumable; a uniform
+    run made at another outer-loop field, and a gmm run made at another final_pruned, are refused."""
+    spec = dataclasses.replace(SPEC, modes=("gmm", "uniform"))
+    gmm0, uniform0, _, _ = plan(spec, tmp_path)
+    make_run_dir(uniform0, checkpoint=True, config=dataclasses.replace(uniform0.config, final_pruned=True))
+    assert run_state(uniform0).action == "resume"
+    make_run_dir(uniform0, checkpoint=True, config=dataclasses.replace(uniform0.config, final_episodes=6))
+    with pytest.raises(StudyError, match="final_episodes=6 there"):
+        run_state(uniform0)
+    make_run_dir(gmm0, checkpoint=True, config=dataclasses.replace(gmm0.config, final_pruned=True))
+    with pytest.raises(StudyError, match="final_pruned=True there, False here"):
         run_state(gmm0)
 
 
@@ -363,11 +380,53 @@ def test_a_sweep_trained_at_other_settings_than_a_retraining_is_refused(tmp_path
     assert "ppo.anneal_lr=True there, False here" in err and not out.exists()
 
 
+def assert_trained_alike(dirs: list[Path]) -> None:
+    """Two run directories whose learners end with bit-identical tensors (policy, optimiser) and
+    whose every update logged the same losses and episodes."""
+    import torch
+
+    def tensors(state, prefix=""):
+        for k, v in state.items():
+            if isinstance(v, torch.Tensor):
+                yield f"{prefix}{k}", v
+            elif isinstance(v, dict):
+                yield from tensors(v, f"{prefix}{k}.")
+    a, b = (dict(tensors(torch.load(d / "checkpoints" / "learner.pt", weights_only=False))) for d in dirs)
+    assert a and a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [(d / "metrics.csv").read_text().splitlines() for d in dirs]
+    header = rows[0][0].split(",")
+    learned = [i for i, name in enumerate(header) if name in ("policy_loss", "value_loss", "approx_kl", "entropy",
+                                                               "mean_return_round", "episodes_this_round")]
+    assert len(learned) == 6 and len(rows[0]) == len(rows[1]) > 2
+    assert [[r.split(",")[i] for i in learned] for r in rows[0][1:]] == \
+        [[r.split(",")[i] for i in learned] for r in rows[1][1:]]
+
+
+def test_a_uniform_run_trains_and_chooses_the_same_whatever_the_gmm_only_fields_say(tmp_path):
+    """GMM_ONLY_FIELDS may differ between a uniform run and its resume at a later preset: two uniform
+    runs that differ in every one of them end with bit-identical policies, training metrics and
+    final choice."""
+    from coaegis.common.config import GMM_ONLY_FIELDS
+
+    other = {"final_pruned": "true"}
+    assert set(other) == set(GMM_ONLY_FIELDS)
+    base = ["run", "smd", "--mode", "uniform", "--workers", "1", "--no-progress", "--total-steps", "6144",
+            "--set", "n_env=8", "--set", "n_inner=1", "--set", "n_design=4"]
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    for d, sets in zip(dirs, ([], [x for k, v in other.items() for x in ("--set", f"{k}={v}")])):
+        result = coaegis(*base, "--run-dir", str(d), *sets, timeout=120)
+        assert result.returncode == 0, result.stderr[-3000:]
+    assert tomllib.loads((dirs[1] / "config.toml").read_text())["final_pruned"] is True  # the field was set
+    assert_trained_alike(dirs)
+    summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
+    assert summaries[0]["best_design"] == summaries[1]["best_design"]
+    assert summaries[0]["best_eval_return"] == summaries[1]["best_eval_return"]
+    assert "final_pruned_candidates" not in summaries[1]
+
+
 def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path):
     """OUTER_LOOP_FIELDS may differ between a sweep's points and their retraining: two fixed runs
     that differ in every one of them end with bit-identical policies and training metrics."""
-    import torch
-
     from coaegis.common.config import OUTER_LOOP_FIELDS
 
     other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "prune_min_length": 0.8,
@@ -383,23 +442,7 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
     for d, sets in zip(dirs, ([], [x for k, v in other.items() for x in ("--set", f"{k}={v}")])):
         result = coaegis(*base, "--run-dir", str(d), *sets, timeout=120)
         assert result.returncode == 0, result.stderr[-3000:]
-    policies = [torch.load(d / "checkpoints" / "learner.pt", weights_only=False) for d in dirs]
-
-    def tensors(state, prefix=""):
-        for k, v in state.items():
-            if isinstance(v, torch.Tensor):
-                yield f"{prefix}{k}", v
-            elif isinstance(v, dict):
-                yield from tensors(v, f"{prefix}{k}.")
-    a, b = dict(tensors(policies[0])), dict(tensors(policies[1]))
-    assert a and a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    rows = [(d / "metrics.csv").read_text().splitlines() for d in dirs]
-    header = rows[0][0].split(",")
-    learned = [i for i, name in enumerate(header) if name in ("policy_loss", "value_loss", "approx_kl", "entropy",
-                                                               "mean_return_round", "episodes_this_round")]
-    assert len(learned) == 6 and len(rows[0]) == len(rows[1]) > 2
-    assert [[r.split(",")[i] for i in learned] for r in rows[0][1:]] == \
-        [[r.split(",")[i] for i in learned] for r in rows[1][1:]]
+    assert_trained_alike(dirs)
 
 
 def test_co_designs_final_designs_are_retrained_before_uniforms(tmp_path):

@@ -225,7 +225,7 @@ class OptimiserCore:
                     elif n_candidates:  # drawn only when asked, so that a run without them keeps its draws
                         _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
                         groups += [("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in candidates]
-            if final and self.config.final_pruned and self.choice is None:
+            if final and self.config.final_pruned:  # never with final_phase=choose (RunConfig refuses it)
                 # each pruned component's mean where its prune left it, judged again by the final policy
                 groups += [("pruned", k["id"], np.repeat(self.space.clip(np.array(k["mean"]))[None], n_final, axis=0))
                            for k in self.mixture.components() if not k["live"]]
@@ -463,7 +463,7 @@ class OptimiserCore:
                              "eval_steps": self.eval_steps}
         if self.mode == "gmm" and self.config.final_candidates and self.choice is None:
             self.final_report["candidates"] = drawn
-        if self.mode == "gmm" and self.config.final_pruned and self.choice is None:
+        if self.mode == "gmm" and self.config.final_pruned:
             self.final_report["pruned_candidates"] = pruned
         if self.choice is not None:
             self.final_report["choice"] = self.choice

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coaegis.common.config import MODES, OUTER_LOOP_FIELDS, ConfigError, RunConfig, build_config, config_from_dict
+from coaegis.common.config import (GMM_ONLY_FIELDS, MODES, OUTER_LOOP_FIELDS, ConfigError, RunConfig, build_config,
+                                   config_from_dict)
 
 # What the study reads from summary.json; the learner writes them all at once, atomically, at the end.
 SUMMARY_KEYS = ("case", "mode", "seed", "total_steps", "wall_time_s", "best_design", "best_eval_return",
@@ -200,8 +201,10 @@ def run_state(run: PlannedRun) -> RunState:
         return RunState("start", "new")
     if not d.is_dir():
         raise StudyError(f"{d}: exists and is not a directory")
-    # a fixed run does not read the outer loop's fields: one made at another preset is the same run
-    diffs = config_differences(run, ignore=OUTER_LOOP_FIELDS if run.mode == "fixed" else ())
+    # a fixed run does not read the outer loop's fields, nor a uniform run gmm's own: one made at
+    # another preset that differs only in those is the same run
+    ignore = {"fixed": OUTER_LOOP_FIELDS, "uniform": GMM_ONLY_FIELDS}.get(run.mode, ())
+    diffs = config_differences(run, ignore=ignore)
     if diffs:
         raise StudyError(f"{d}: made with other settings ({'; '.join(diffs)}); "
                          "choose another --out or remove the directory")
