@@ -162,7 +162,8 @@ class RunConfig:
         need(self.final_phase != "choose" or self.final_candidates >= 1, "final_candidates",
              "must be >= 1 with final_phase=choose (it chooses among the survivor's mean and these draws)")
         need(not (self.final_pruned and self.final_phase == "choose"), "final_pruned",
-             "cannot be set with final_phase=choose (the design chosen after the last prune is the run's)")
+             "cannot be true with final_phase=choose (the design chosen after the last prune is the run's); "
+             "set final_pruned=false with it (the glider preset sets it true)")
         need(self.outer_weights in OUTER_WEIGHTS, "outer_weights", f"must be one of {', '.join(OUTER_WEIGHTS)}")
         need(self.eval_z > 0 and math.isfinite(self.eval_z), "eval_z", "must be a positive number")
         need(self.eval_margin >= 0 and math.isfinite(self.eval_margin), "eval_margin", "must be >= 0")

@@ -91,6 +91,17 @@ def test_the_glider_preset_makes_the_final_choice_on_32_missions_and_the_paper_c
         assert (build_config(case).final_candidates, build_config(case).final_episodes) == (0, 0)
 
 
+def test_the_glider_preset_lets_the_final_choice_take_back_a_pruned_design_and_the_others_do_not():
+    assert build_config("glider").final_pruned is True
+    assert build_config("glider", overrides={"final_pruned": False}).final_pruned is False
+    assert not build_config("smd").final_pruned and not build_config("ppf").final_pruned
+    # final_phase=choose reports the design it chose, so the preset's final_pruned must be turned off with it
+    with pytest.raises(ConfigError, match="final_pruned: cannot be true with final_phase=choose.*final_pruned=false"):
+        build_config("glider", overrides={"final_phase": "choose"})
+    chosen = build_config("glider", overrides={"final_phase": "choose", "final_pruned": False})
+    assert (chosen.final_phase, chosen.final_pruned) == ("choose", False)
+
+
 def test_the_glider_preset_gives_the_ppo_update_two_threads_and_a_bad_count_is_named():
     assert build_config("glider").learner_threads == 2
     assert build_config("smd").learner_threads == 1 and build_config("ppf").learner_threads == 1
