@@ -380,6 +380,15 @@ def test_a_sweep_trained_at_other_settings_than_a_retraining_is_refused(tmp_path
     assert "ppo.anneal_lr=True there, False here" in err and not out.exists()
 
 
+def run_with_and_without(tmp_path: Path, argv: list[str], fields: dict) -> list[Path]:
+    """`coaegis` argv run twice, into tmp_path/a as it is and into tmp_path/b with every field set."""
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    for d, sets in zip(dirs, ([], [x for k, v in fields.items() for x in ("--set", f"{k}={v}")])):
+        result = coaegis(*argv, "--run-dir", str(d), *sets, timeout=120)
+        assert result.returncode == 0, result.stderr[-3000:]
+    return dirs
+
+
 def assert_trained_alike(dirs: list[Path]) -> None:
     """Two run directories whose learners end with bit-identical tensors (policy, optimiser) and
     whose every update logged the same losses and episodes."""
@@ -412,10 +421,7 @@ def test_a_uniform_run_trains_and_chooses_the_same_whatever_the_gmm_only_fields_
     assert set(other) == set(GMM_ONLY_FIELDS)
     base = ["run", "smd", "--mode", "uniform", "--workers", "1", "--no-progress", "--total-steps", "6144",
             "--set", "n_env=8", "--set", "n_inner=1", "--set", "n_design=4"]
-    dirs = [tmp_path / "a", tmp_path / "b"]
-    for d, sets in zip(dirs, ([], [x for k, v in other.items() for x in ("--set", f"{k}={v}")])):
-        result = coaegis(*base, "--run-dir", str(d), *sets, timeout=120)
-        assert result.returncode == 0, result.stderr[-3000:]
+    dirs = run_with_and_without(tmp_path, base, other)
     assert tomllib.loads((dirs[1] / "config.toml").read_text())["final_pruned"] is True  # the field was set
     assert_trained_alike(dirs)
     summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
@@ -438,10 +444,7 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
     assert set(other) == set(OUTER_LOOP_FIELDS)
     base = ["run", "smd", "--mode", "fixed", "--design", "k=0.6,c=0.1", "--workers", "1", "--no-progress",
             "--total-steps", "6144", "--set", "n_env=8", "--set", "n_inner=1"]
-    dirs = [tmp_path / "a", tmp_path / "b"]
-    for d, sets in zip(dirs, ([], [x for k, v in other.items() for x in ("--set", f"{k}={v}")])):
-        result = coaegis(*base, "--run-dir", str(d), *sets, timeout=120)
-        assert result.returncode == 0, result.stderr[-3000:]
+    dirs = run_with_and_without(tmp_path, base, other)
     assert_trained_alike(dirs)
 
 
