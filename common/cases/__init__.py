@@ -196,10 +196,10 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         # from it (gmm), or among the 16 LHS designs (uniform), on 32 missions each, not 8: two
         # designs' returns on one mission differ by about 1,700, so 8 missions separate only
         # candidates about 1,200 apart. It gained in both modes, post hoc over seven seeds and in-run.
-        # The pruned components' means join that choice (gmm): a prune is decided on 32 missions
-        # under the policy of its moment and never revisited, and the final policy still flies some
-        # dropped designs best. In-run over seven seeds it changed no choice for the worse and
-        # rescued the one seed whose survivor had walked off the good region.
+        # The pruned components' means join that choice (gmm): a prune is decided on up to 32 missions
+        # a component under the policy of its moment and never revisited, and the final policy
+        # still flies some dropped designs best. In-run over seven seeds it changed no choice for
+        # the worse and rescued the one seed whose survivor had walked off the good region.
         preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4,
                 "final_candidates": 16, "final_episodes": 32, "final_pruned": True},
         ppo_preset=dict(anneal_lr=False),
