@@ -38,7 +38,7 @@ SHAPES = {"smd": (8, 256), "glider": (32, 128)}
 def start_run(run_dir: Path, workers: int, total: int, case: str = "smd") -> subprocess.Popen:
     n_env, n_step = SHAPES[case]
     return subprocess.Popen([*PY, "coaegis.services.cli", "run", case, "--workers", str(workers), "--run-dir", str(run_dir),
-                             "--no-progress", "--set", f"n_env={n_env}", "--set", f"n_step={n_step}",
+                             "--no-progress", "--set", f"algorithm.n_env={n_env}", "--set", f"algorithm.n_step={n_step}",
                              "--total-steps", str(total)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 

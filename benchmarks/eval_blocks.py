@@ -43,7 +43,7 @@ def time_share(case_name: str, n_items: int) -> dict:
     t0 = time.perf_counter()
     whole, _ = evaluate_designs(case, worker.policy, designs, seeds, sims=sims)
     one_pass = time.perf_counter() - t0
-    block = eval_block(config.n_env)
+    block = eval_block(config.algorithm.n_env)
     request = {"request": 1, "version": worker.policy_version, "incarnation": worker.incarnation,
                "designs": designs, "seeds": seeds, "assignment": {"w": items}}
     t0 = time.perf_counter()

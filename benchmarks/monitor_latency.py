@@ -23,8 +23,9 @@ import urllib.request
 from pathlib import Path
 
 TARGET_S = 1.0
-RUN = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "n_env=8", "--set", "n_design=4",
-       "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=4"]
+RUN = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "algorithm.n_env=8",
+       "--set", "algorithm.n_design=4", "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1",
+       "--set", "algorithm.n_prune=2", "--set", "evaluation.n_eval=4"]
 
 
 def free_port() -> int:

@@ -107,10 +107,11 @@ def one_run(workers: int, args: argparse.Namespace, work: Path) -> dict:
     if n_env < workers:
         raise SystemExit(f"--n-env {n_env} is fewer slots than {workers} workers")
     config = build_config(args.case, overrides={
-        "n_env": n_env, "n_step": args.n_step, "episode_steps": args.n_step,
-        "total_steps": n_env * args.n_step * args.rounds,
-        "n_inner": 1, "n_freeze": 1, "n_prune": max(2, args.rounds // 3), "n_design": 4, "n_eval": 4,
-        "ppo.update_epochs": 1, "round_timeout_s": args.timeout, "seed": 0})
+        "algorithm.n_env": n_env, "algorithm.n_step": args.n_step, "episode_steps": args.n_step,
+        "algorithm.total_steps": n_env * args.n_step * args.rounds,
+        "algorithm.n_inner": 1, "algorithm.n_freeze": 1, "algorithm.n_prune": max(2, args.rounds // 3),
+        "algorithm.n_design": 4, "evaluation.n_eval": 4,
+        "ppo.update_epochs": 1, "transport.round_timeout_s": args.timeout, "seed": 0})
     run_dir = work / f"w{workers}"
     run_dir.mkdir(parents=True)
     (run_dir / "config.toml").write_text(to_toml(config))

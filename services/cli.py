@@ -104,7 +104,7 @@ def cmd_run(argv: list[str]) -> int:
     p.add_argument("--run-dir", help="run directory (default runs/<run-id>)")
     p.add_argument("--config", help="TOML file overriding the case preset")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config field, e.g. --set n_eval=16 --set ppo.learning_rate=1e-3")
+                   help="override one config field, e.g. --set evaluation.n_eval=16 --set ppo.learning_rate=1e-3")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--insecure", action="store_true",
                    help="an open hub (a plain-TCP Zenoh peer any local process can join) instead of the "
@@ -118,9 +118,10 @@ def cmd_run(argv: list[str]) -> int:
         p.error("the case is required (or --env ENV --design-space SPACE, or --resume RUN_DIR)")
     try:
         overrides = parse_set(env_items + args.set)
-        for name in ("seed", "mode", "design", "total_steps"):
-            if getattr(args, name) is not None:
-                overrides[name] = getattr(args, name)
+        for option, name in (("seed", "seed"), ("mode", "mode"), ("design", "design"),
+                             ("total_steps", "algorithm.total_steps")):
+            if getattr(args, option) is not None:
+                overrides[name] = getattr(args, option)
         config = build_config(args.case, file=args.config, overrides=overrides)
         if config.case != args.case:
             raise ConfigError(f"case: the config file says {config.case!r} but the command line says {args.case!r}")

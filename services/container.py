@@ -19,7 +19,7 @@ passes them through from the host's environment or `.env`, with the defaults sho
 | `COAEGIS_MODE` | gmm, uniform or fixed | the preset's (gmm) |
 | `COAEGIS_DESIGN` | the design for mode fixed, e.g. `k=0.5,c=-0.2` | |
 | `COAEGIS_TOTAL_STEPS` | total environment steps | the preset's |
-| `COAEGIS_SET` | more overrides as `coaegis run --set`, space- or comma-separated: `n_env=8 n_eval=16` | |
+| `COAEGIS_SET` | more overrides as `coaegis run --set`, space- or comma-separated: `algorithm.n_env=8 evaluation.n_eval=16` | |
 
 Every service of a run must see the same values (the compose file gives them all one block).
 The learner and the optimiser write the resolved configuration to RUN_DIR/config.toml, as
@@ -37,7 +37,7 @@ from pathlib import Path
 ROLES = ("learner", "optimiser", "worker")
 COMMANDS = (*ROLES, "certs", "health")
 ENV_FIELDS = (("COAEGIS_SEED", "seed", int), ("COAEGIS_MODE", "mode", str), ("COAEGIS_DESIGN", "design", str),
-              ("COAEGIS_TOTAL_STEPS", "total_steps", int))
+              ("COAEGIS_TOTAL_STEPS", "algorithm.total_steps", int))
 
 
 def config_from_env(env=os.environ):
@@ -68,15 +68,23 @@ def _option(argv: list[str], name: str) -> str | None:
 
 def write_config(role: str, argv: list[str], config) -> Path:
     from coaegis.common.atomic_io import atomic_write_text
-    from coaegis.common.config import ConfigError, to_toml
+    from coaegis.common.config import ConfigError, build_config, to_toml
 
     text = to_toml(config)
     run_dir = _option(argv, "--run-dir")
     if role in ("learner", "optimiser") and run_dir:
         path = Path(run_dir) / "config.toml"
-        if path.exists() and path.read_text() != text:
-            raise ConfigError(f"{path} holds another configuration: this run directory belongs to another "
-                              "study (choose another COAEGIS_RUN, or remove the directory)")
+        if path.exists():
+            # the same run if the file reads to the same config, whichever spelling it has (a
+            # run directory keeps the file it was started with)
+            try:
+                same = build_config(file=path) == config
+            except ConfigError:
+                same = False
+            if not same:
+                raise ConfigError(f"{path} holds another configuration: this run directory belongs to another "
+                                  "study (choose another COAEGIS_RUN, or remove the directory)")
+            return path
         atomic_write_text(path, text)
         return path
     fd, name = tempfile.mkstemp(prefix=f"coaegis-{role}-", suffix=".toml")
@@ -96,7 +104,8 @@ def run_service(role: str, argv: list[str]) -> None:
     except (ConfigError, ValueError, OSError) as exc:
         sys.exit(f"error: {exc}")
     print(f"coaegis {role}: case={config.case} mode={config.mode} seed={config.seed} "
-          f"total_steps={config.total_steps} n_env={config.n_env} (config {path})", file=sys.stderr, flush=True)
+          f"total_steps={config.algorithm.total_steps} n_env={config.algorithm.n_env} (config {path})", file=sys.stderr,
+          flush=True)
     from coaegis.services.cli import main as cli_main
 
     try:

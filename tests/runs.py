@@ -8,8 +8,9 @@ from pathlib import Path
 # A shortened study that still passes through the warm start, mixture updates and two prunes:
 # rounds of 8 slots x 256 steps (one full episode per slot per round), an outer iteration per
 # round, warm start of one round, evaluation and pruning every second outer iteration.
-SHORT = ["--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1",
-         "--set", "n_prune=2", "--set", "n_eval=4", "--set", "checkpoint_every=3", "--total-steps", "16384"]
+SHORT = ["--set", "algorithm.n_env=8", "--set", "algorithm.n_design=4", "--set", "algorithm.n_inner=1",
+         "--set", "algorithm.n_freeze=1", "--set", "algorithm.n_prune=2", "--set", "evaluation.n_eval=4",
+         "--set", "transport.checkpoint_every=3", "--total-steps", "16384"]
 VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
 
 

@@ -25,7 +25,8 @@ from coaegis.common.cases import get_case
 
 
 def demo(episode_steps, params):
-    """The spring-mass-damper under another name, with a preset of its own."""
+    """The spring-mass-damper under another name, with a preset of its own: the built-in's, with
+    fields set after it by their flat names."""
     base = get_case("smd", episode_steps, params)
     return dataclasses.replace(base, name="demo", title="a spring-mass-damper from a plugin",
                                preset={**base.preset, "total_steps": 8192, "n_env": 8, "n_design": 4,
@@ -65,8 +66,8 @@ def test_the_built_ins_are_registered_in_code_with_their_presets():
     assert {"smd", "ppf", "glider"} <= set(available_cases())
     assert all(case_origins()[name] == ("built-in", None) for name in ("smd", "ppf", "glider"))
     glider = get_case("glider")
-    assert glider.preset["total_steps"] == 6_000_000 and glider.preset["learner_threads"] == 2
-    assert build_config("glider").learner_threads == 2 and build_config("ppf").total_steps == 600_000
+    assert glider.preset["algorithm.total_steps"] == 6_000_000 and glider.preset["transport.learner_threads"] == 2
+    assert build_config("glider").transport.learner_threads == 2 and build_config("ppf").algorithm.total_steps == 600_000
     assert get_case("smd").ppo_preset == {"anneal_lr": False} and build_config("smd").ppo.anneal_lr is False
     assert get_case("glider").ppo_preset == {"anneal_lr": False} and get_case("ppf").ppo_preset == {}
     assert get_case("glider").named_designs["feather"] and get_case("ppf").analysis and not get_case("smd").analysis

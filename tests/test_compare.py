@@ -44,7 +44,7 @@ def test_an_evaluation_budget_parts_the_runs_at_the_update_after_its_first_longe
     batches, and differ from the next update on."""
     ref_dir, _ = short_run
     budget_dir = tmp_path / "budget"
-    run_short(budget_dir, extra=("--set", "eval_max_episodes=256"))
+    run_short(budget_dir, extra=("--set", "evaluation.eval_max_episodes=256"))
     ref, budget = prune_events(ref_dir), prune_events(budget_dir)
     longer = min(s for s in budget if s in ref and budget[s]["batches"] != ref[s]["batches"])
     steps = metric_steps(ref_dir)
@@ -65,8 +65,8 @@ def test_final_phase_choose_trains_on_its_choice_from_the_last_prune_and_reports
     by the final policy on the final evaluation's 4 episodes."""
     ref_dir, _ = short_run
     run_dir = tmp_path / "choose"
-    summary = run_short(run_dir, extra=("--set", "final_phase=choose", "--set", "final_candidates=3",
-                                        "--set", "final_episodes=4"))
+    summary = run_short(run_dir, extra=("--set", "evaluation.final_phase=choose", "--set", "evaluation.final_candidates=3",
+                                        "--set", "evaluation.final_episodes=4"))
     choice = summary["final_phase_choice"]
     assert len(choice["candidates"]) == 4 and choice["episodes"] == 4 and choice["candidates"][0]["mean"]
     assert choice["eval_return"] == max(c["eval_return"] for c in choice["candidates"])

@@ -5,7 +5,7 @@ import pytest
 
 from coaegis.common import messages
 from coaegis.common.cases import get_case
-from coaegis.common.config import ConfigError, build_config
+from coaegis.common.config import ConfigError, build_config, dotted_name
 from coaegis.common.partition import assign_slots
 from coaegis.services.design_optimiser.core import OptimiserCore
 from coaegis.services.learner.core import FragmentRejected, LearnerCore
@@ -83,7 +83,7 @@ def test_paper_schedule_prunes_where_the_paper_shows_it():
             event["pruned"], key=lambda c: -event["eval_returns"][str(c)])
         assert records[0]["decision"] == "best" and records[0]["id"] in event["survivors"]
         for r in records:
-            assert len(r["returns"]) == config.n_eval
+            assert len(r["returns"]) == config.evaluation.n_eval
             assert r["mean"] == pytest.approx(event["eval_returns"][str(r["id"])])
             assert r["diff_mean"] == pytest.approx(r["mean"] - records[0]["mean"]) and r["diff_mean"] <= 0
 
@@ -113,7 +113,8 @@ def test_slot_assignment_covers_every_slot_once(workers, n):
 
 
 def small_config():
-    return build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 2})
+    return build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.n_step": 16, "algorithm.total_steps": 128,
+                                          "algorithm.n_design": 2})
 
 
 def one_round(workers):
@@ -144,7 +145,8 @@ def test_learner_batch_does_not_depend_on_the_worker_split():
 
 def test_a_shortened_last_round_lands_exactly_on_total_steps():
     # 4 slots x 16 steps = 64 per round; 168 = 2 full rounds + one of 10 steps per slot.
-    config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 168, "n_design": 2})
+    config = build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.n_step": 16, "algorithm.total_steps": 168,
+                                            "algorithm.n_design": 2})
     case = get_case("smd")
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
     worker = WorkerCore("w1", config, case)
@@ -161,7 +163,7 @@ def test_a_shortened_last_round_lands_exactly_on_total_steps():
         learner.add_fragment(fragment)
         learner.update()
     assert sizes == [16, 16, 10]
-    assert learner.step == config.total_steps == 168 and learner.finished and learner.version == 3
+    assert learner.step == config.algorithm.total_steps == 168 and learner.finished and learner.version == 3
 
 
 def test_learner_refuses_fragments_without_a_round_of_the_wrong_shape_and_early_updates():
@@ -238,8 +240,9 @@ def test_a_worker_answers_a_long_evaluation_in_blocks_the_optimiser_takes_one_by
     block, each flown with the item at its row of a block-sized batch: the same returns
     whichever worker flies the block. The optimiser takes each part as progress, refuses an item
     it did not assign, and a request asked again gives the same results without flying them again."""
-    config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 2,
-                                            "final_candidates": 4, "final_episodes": 40})
+    config = build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.n_step": 16, "algorithm.total_steps": 128,
+                                            "algorithm.n_design": 2, "evaluation.final_candidates": 4,
+                                            "evaluation.final_episodes": 40})
     case, block = get_case("smd"), eval_block(4)
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
     optimiser.incarnation = learner.incarnation
@@ -303,7 +306,7 @@ def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
         learner.add_fragment(pieces[0][0])
     before = learner.step
     learner.update()
-    assert learner.step - before == config.n_env * plan["n_steps"]
+    assert learner.step - before == config.algorithm.n_env * plan["n_steps"]
 
 
 def test_a_revised_round_brings_back_a_piece_the_learner_lost():
@@ -353,8 +356,9 @@ def test_a_slot_in_the_batch_is_not_stepped_again_when_its_dead_workers_slots_mo
 
 def test_epoch_end_version_matches_the_optimisers_schedule():
     for mode, extra in (("gmm", {}), ("uniform", {}), ("fixed", {"design": "k=0.5,c=0.0"})):
-        config = build_config("smd", overrides={"mode": mode, "n_env": 4, "n_step": 16, "n_inner": 3,
-                                                "total_steps": 4 * 16 * 10 + 4 * 8, **extra})
+        config = build_config("smd", overrides={"mode": mode, "algorithm.n_env": 4, "algorithm.n_step": 16,
+                                                "algorithm.n_inner": 3, "algorithm.total_steps": 4 * 16 * 10 + 4 * 8,
+                                                **extra})
         assert config.num_rounds == 11 and config.round_steps(10) == 8  # a shortened last round
         optimiser = OptimiserCore(config, get_case("smd"))
         starts = []
@@ -372,8 +376,9 @@ def test_worker_reports_only_episodes_that_start_with_room_to_finish():
     """Episodes cut by the epoch's end are never reported, so an episode that starts mid-epoch is
     reported only if it started with the whole episode limit left: its outcome cannot decide."""
     L, T, n_env = 30, 20, 16  # epoch of 3 x 20 = 60 steps; an episode needs 30 of them
-    config = build_config("ppf", overrides={"n_env": n_env, "n_step": T, "n_inner": 3, "episode_steps": L,
-                                            "total_steps": n_env * T * 6, "n_design": 4})
+    config = build_config("ppf", overrides={"algorithm.n_env": n_env, "algorithm.n_step": T, "algorithm.n_inner": 3,
+                                            "episode_steps": L, "algorithm.total_steps": n_env * T * 6,
+                                            "algorithm.n_design": 4})
     case = get_case("ppf", episode_steps=L)
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
     worker = WorkerCore("w", config, case)
@@ -424,7 +429,9 @@ def evaluate_until_decided(core, returns_of):
 
 
 def gmm_core(**overrides):
-    config = build_config("smd", overrides={"n_eval": 4, "eval_max_batches": 5, **overrides})
+    """An smd optimiser core at its first allocation; `overrides` by flat name (eval_max_batches=1)."""
+    changes = {dotted_name(k): v for k, v in overrides.items()}
+    config = build_config("smd", overrides={"evaluation.n_eval": 4, "evaluation.eval_max_batches": 5, **changes})
     core = OptimiserCore(config, get_case("smd"))
     core.new_allocation(0)
     return core
@@ -466,7 +473,7 @@ def test_a_prune_waits_until_the_policy_keeps_some_components_designs_alive():
     def crash_before_100k(step, n):  # every episode of the first evaluation ends at step 64 of 256
         return np.full(n, 64 if step < 100_000 else 256, np.int32)
 
-    config = build_config("smd", overrides={"prune_min_length": 0.5})
+    config = build_config("smd", overrides={"evaluation.prune_min_length": 0.5})
     core, prunes, _ = drive_schedule(config, crash_before_100k)
     assert prunes == [(122_880, 4), (184_320, 2), (245_760, 1)]  # each one boundary later
     (postponed,) = core.postponed_prunes
@@ -480,7 +487,7 @@ def test_a_prune_waits_until_the_policy_keeps_some_components_designs_alive():
     paper, paper_prunes, _ = drive_schedule(build_config("smd"), crash_before_100k)
     assert paper_prunes == [(61_440, 4), (122_880, 2), (184_320, 1)] and paper.postponed_prunes == []
     with pytest.raises(Exception, match="prune_min_length"):
-        build_config("smd", overrides={"prune_min_length": 1.5})
+        build_config("smd", overrides={"evaluation.prune_min_length": 1.5})
 
 
 def test_one_component_living_long_enough_lets_the_prune_go_ahead():
@@ -523,7 +530,7 @@ def test_a_postponed_prune_flies_one_batch_however_unresolved():
 
 def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     sample, _, updates_sample = drive_schedule(build_config("smd"))
-    config = build_config("smd", overrides={"final_phase": "fix"})
+    config = build_config("smd", overrides={"evaluation.final_phase": "fix"})
     core, prunes, updates = drive_schedule(config)
     assert prunes == [(61_440, 4), (122_880, 2), (184_320, 1)]
     last_prune = prunes[-1][0]
@@ -531,7 +538,7 @@ def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     assert updates == [u for u in updates_sample if u <= last_prune] and max(updates_sample) > last_prune
     (survivor,) = core.mixture.live_ids
     mean = core.space.clip(np.array(core.mixture.components()[survivor]["mean"]))
-    assert np.array_equal(core.allocation["designs"], np.repeat(mean[None], config.n_env, axis=0))
+    assert np.array_equal(core.allocation["designs"], np.repeat(mean[None], config.algorithm.n_env, axis=0))
     assert set(core.allocation["components"].tolist()) == {survivor}
     assert core.last_update["reason"].startswith("final phase")
     # the distribution state names the phase and its design, and the bus carries both
@@ -540,12 +547,13 @@ def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     assert state["final_design"] == {"design": pytest.approx(mean.tolist()), "source": "mean", "since_step": last_prune}
     assert sample.phase == "codesign" and "final_design" not in sample.distribution_state()
     with pytest.raises(Exception, match="final_phase"):
-        build_config("smd", overrides={"final_phase": "shrink"})
+        build_config("smd", overrides={"evaluation.final_phase": "shrink"})
 
 
 def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after_the_last_prune():
     sample, _, updates_sample = drive_schedule(build_config("smd"))
-    config = build_config("smd", overrides={"final_phase": "choose", "final_candidates": 5, "final_episodes": 3})
+    config = build_config("smd", overrides={"evaluation.final_phase": "choose", "evaluation.final_candidates": 5,
+                                            "evaluation.final_episodes": 3})
     core, prunes, updates = drive_schedule(config)
     assert prunes == [(61_440, 4), (122_880, 2), (184_320, 1)]
     last_prune = prunes[-1][0]
@@ -562,7 +570,7 @@ def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after
     best = choice["candidates"][int(np.argmax(scored))]
     assert choice["design"] == best["design"] and not best["mean"]  # the draws matter on this landscape
     chosen = np.array([choice["design"][n] for n in names])
-    assert np.array_equal(core.allocation["designs"], np.repeat(chosen[None], config.n_env, axis=0))
+    assert np.array_equal(core.allocation["designs"], np.repeat(chosen[None], config.algorithm.n_env, axis=0))
     assert set(core.allocation["components"].tolist()) == {survivor}
     assert core.last_update["reason"].startswith("final phase")
     # a resumed optimiser keeps the choice and allocates it again
@@ -576,7 +584,7 @@ def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after
     request = core.start_evaluation(["w"], final=True)
     assert core.phase == "evaluating" and core.distribution_state()["final_design"] == final_design
     kinds = [what for what, _, _ in core.evaluation["groups"]]
-    assert kinds == ["samples", "mean", "chosen"] and request["n_items"] == config.n_eval + 2 * 3
+    assert kinds == ["samples", "mean", "chosen"] and request["n_items"] == config.evaluation.n_eval + 2 * 3
     fly_synthetic(core, request)
     report = core.finish_final_evaluation()
     assert report["best_design"] == choice["design"] and report["choice"] == choice
@@ -585,26 +593,27 @@ def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after
 
 def test_final_phase_choose_needs_candidates_to_choose_among():
     with pytest.raises(ConfigError, match="final_candidates.*final_phase=choose"):
-        build_config("smd", overrides={"final_phase": "choose"})
-    assert build_config("smd", overrides={"final_phase": "choose", "final_candidates": 1}).final_phase == "choose"
+        build_config("smd", overrides={"evaluation.final_phase": "choose"})
+    assert build_config("smd", overrides={"evaluation.final_phase": "choose",
+                                          "evaluation.final_candidates": 1}).evaluation.final_phase == "choose"
 
 
 def test_outer_weights_raw_reaches_the_mixture_and_changes_its_path_not_its_schedule():
     standard, prunes_standard, updates_standard = drive_schedule(build_config("smd"))
-    raw, prunes_raw, updates_raw = drive_schedule(build_config("smd", overrides={"outer_weights": "raw"}))
+    raw, prunes_raw, updates_raw = drive_schedule(build_config("smd", overrides={"algorithm.outer_weights": "raw"}))
     assert standard.mixture.weights == "standardised" and raw.mixture.weights == "raw"
     assert [n for _, n in prunes_raw] == [n for _, n in prunes_standard] == [4, 2, 1]
     assert updates_raw == updates_standard  # the same update steps, with other weights
     means = [np.array([c["mean"] for c in core.mixture.components()]) for core in (standard, raw)]
     assert not np.allclose(means[0], means[1])
     with pytest.raises(Exception, match="outer_weights"):
-        build_config("smd", overrides={"outer_weights": "ranked"})
+        build_config("smd", overrides={"algorithm.outer_weights": "ranked"})
 
 
 def test_prune_evaluation_uses_common_random_numbers_and_ranks_by_them():
     core = gmm_core(eval_max_batches=1)
     request = core.start_evaluation(["w1", "w2"])
-    n_live, n_eval = core.mixture.n_live, core.config.n_eval
+    n_live, n_eval = core.mixture.n_live, core.config.evaluation.n_eval
     seeds = request["seeds"].reshape(n_live, n_eval)
     # the j-th design of every component meets the same episode, and the n_eval episodes differ
     assert (seeds == seeds[0]).all() and len(set(seeds[0].tolist())) == n_eval
@@ -678,7 +687,7 @@ def test_a_prune_waits_until_some_component_earns_the_return_asked_for():
     assert short.unready_reasons() == ["evaluation episodes lasted at most 25% of the limit on average, 50% needed"]
     # off by default: the paper's schedule prunes whatever the returns
     paper = evaluated(-1e6)
-    assert paper.config.prune_min_return is None and len(paper.finish_prune_evaluation()) == 4
+    assert paper.config.evaluation.prune_min_return is None and len(paper.finish_prune_evaluation()) == 4
 
 
 def test_prune_min_return_is_checked_and_written_only_when_set(tmp_path):
@@ -686,10 +695,10 @@ def test_prune_min_return_is_checked_and_written_only_when_set(tmp_path):
 
     for bad in (float("nan"), float("inf")):
         with pytest.raises(ConfigError, match="prune_min_return: must be a finite number"):
-            build_config("glider", overrides={"prune_min_return": bad})
+            build_config("glider", overrides={"evaluation.prune_min_return": bad})
     with pytest.raises(ConfigError, match="prune_min_return"):
-        build_config("glider", overrides={"prune_min_return": "high"})
-    off, on = build_config("glider"), build_config("glider", overrides={"prune_min_return": 0})
+        build_config("glider", overrides={"evaluation.prune_min_return": "high"})
+    off, on = build_config("glider"), build_config("glider", overrides={"evaluation.prune_min_return": 0})
     assert "prune_min_return" not in to_toml(off) and "prune_min_return = 0.0" in to_toml(on)
     for config in (off, on):
         path = tmp_path / "config.toml"
@@ -723,7 +732,7 @@ def test_an_episode_budget_gives_fewer_components_more_batches():
     # a budget below the batch cap does not lower it
     assert batches_per_prune(gmm_core(eval_max_batches=3, eval_max_episodes=40)) == [(8, 3), (4, 3), (2, 5)]
     with pytest.raises(Exception, match="eval_max_episodes: must be >= 0"):
-        build_config("smd", overrides={"eval_max_episodes": -1})
+        build_config("smd", overrides={"evaluation.eval_max_episodes": -1})
 
 
 def by_design(groups):
@@ -774,7 +783,7 @@ def test_final_candidates_choose_among_designs_drawn_from_each_survivor():
     _, report = final_evaluation(gmm_core(final_candidates=6, init_std_fraction=0.3), candidates_crash)
     assert report["best_eval_return"] == max(c["mean_eval_return"] for c in report["components"])
     with pytest.raises(Exception, match="final_candidates: must be >= 0"):
-        build_config("smd", overrides={"final_candidates": -1})
+        build_config("smd", overrides={"evaluation.final_candidates": -1})
 
 
 def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared_seeds():
@@ -790,13 +799,14 @@ def test_final_episodes_fly_every_candidate_of_the_final_choice_longer_on_shared
         assert (rest == rest[0]).all() and (samples == rest[0, :4]).all()
     assert len(report["candidates"]) == 3 * 8
     for mode, overrides, n in (("uniform", {}, 8 * 10), ("fixed", {"design": "k=0.5,c=0"}, 10)):
-        config = build_config("smd", overrides={"mode": mode, "n_eval": 4, "final_episodes": 10, **overrides})
+        config = build_config("smd", overrides={"mode": mode, "evaluation.n_eval": 4, "evaluation.final_episodes": 10,
+                                                **overrides})
         other = OptimiserCore(config, get_case("smd"))
         other.new_allocation(0)
         request, _ = final_evaluation(other, by_design)
         assert request["n_items"] == n and len(set(request["seeds"].tolist())) == 10
     with pytest.raises(Exception, match="final_episodes: must be >= 0"):
-        build_config("smd", overrides={"final_episodes": -2})
+        build_config("smd", overrides={"evaluation.final_episodes": -2})
 
 
 def test_final_pruned_judges_every_pruned_component_again_by_the_final_policy():
@@ -844,7 +854,8 @@ def test_final_pruned_judges_every_pruned_component_again_by_the_final_policy():
     assert len(report["pruned_candidates"]) == len(dropped)
     assert report["best_eval_return"] == max(c["mean_eval_return"] for c in report["components"])
     with pytest.raises(ConfigError, match="final_pruned.*final_phase=choose"):
-        build_config("smd", overrides={"final_pruned": True, "final_phase": "choose", "final_candidates": 2})
+        build_config("smd", overrides={"evaluation.final_pruned": True, "evaluation.final_phase": "choose",
+                                       "evaluation.final_candidates": 2})
 
 
 @pytest.mark.parametrize("mode", ["uniform", "gmm"])
@@ -853,7 +864,8 @@ def test_an_optimiser_restored_from_a_checkpoint_draws_what_it_would_have_drawn(
     the generator's state leaves out: a restored uniform optimiser once drew its first epochs'
     designs again. Restored from its checkpoint (and from one written before the count was
     saved), it draws the same next allocation and final candidates as the optimiser that ran on."""
-    config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 4,
+    config = build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.n_step": 16, "algorithm.total_steps": 128,
+                                            "algorithm.n_design": 4,
                                             "mode": mode})
     ran_on = OptimiserCore(config, get_case("smd"))
     for version in range(3):

@@ -288,8 +288,9 @@ def test_coaegis_run_glider_finishes_over_zenoh(tmp_path):
 
     run_dir = tmp_path / "glider"
     result = coaegis("run", "glider", "--workers", "2", "--seed", "0", "--run-dir", str(run_dir), "--no-progress",
-                     "--set", "n_env=4", "--set", "n_step=16", "--set", "n_design=2", "--set", "n_inner=1",
-                     "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=1", "--set", "episode_steps=16",
+                     "--set", "algorithm.n_env=4", "--set", "algorithm.n_step=16", "--set", "algorithm.n_design=2",
+                     "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1", "--set", "algorithm.n_prune=2",
+                     "--set", "evaluation.n_eval=1", "--set", "episode_steps=16",
                      "--total-steps", "384", timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -172,8 +172,8 @@ def test_design_fields_check_inertia_and_springs_by_slot():
 
 def worker_fragments(reuse: bool):
     """Two workers' worth of rounds over three allocation epochs, each with new designs."""
-    config = build_config("glider", overrides={"n_env": 3, "n_step": 8, "n_inner": 1, "n_design": 2,
-                                               "total_steps": 72, "n_eval": 2})
+    config = build_config("glider", overrides={"algorithm.n_env": 3, "algorithm.n_step": 8, "algorithm.n_inner": 1,
+                                               "algorithm.n_design": 2, "algorithm.total_steps": 72, "evaluation.n_eval": 2})
     case = config.case_spec()
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
     worker = WorkerCore("w", config, case, reuse_sims=reuse)

@@ -96,7 +96,7 @@ def test_the_case_carries_the_env_and_a_preset_that_fits_its_episodes():
     long = describe_env("design_envs:SpringNoLimit-v0", SPACE, 1000)
     assert long[3] == 1000
     config = gym_config("design_envs:SpringNoLimit-v0", episode_steps=1000)
-    assert config.n_inner * config.n_step >= 1000  # one episode fits in an allocation epoch
+    assert config.algorithm.n_inner * config.algorithm.n_step >= 1000  # one episode fits in an allocation epoch
     config.check_episode_limit(1000)
 
 
@@ -205,8 +205,9 @@ def _run(tmp_path, env_id, total, extra_env=None, timeout=150):
     started = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "coaegis.services.cli", "run", "--env", f"design_envs:{env_id}",
                           "--design-space", SPACE, "--workers", "2", "--run-dir", str(run_dir), "--no-progress",
-                          "--total-steps", str(total), "--set", "n_env=4", "--set", "n_step=64", "--set", "n_inner=1",
-                          "--set", "n_freeze=1", "--set", "n_design=2", "--set", "n_eval=2"],
+                          "--total-steps", str(total), "--set", "algorithm.n_env=4", "--set", "algorithm.n_step=64",
+                          "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1", "--set", "algorithm.n_design=2",
+                          "--set", "evaluation.n_eval=2"],
                          capture_output=True, text=True, timeout=timeout, env=env, cwd=tmp_path)
     return out, run_dir, time.monotonic() - started
 
@@ -249,7 +250,7 @@ def test_sweep_and_report_work_for_an_env(tmp_path):
     cli = [sys.executable, "-m", "coaegis.services.cli"]
     out = subprocess.run([*cli, "sweep", "--env", ENV, "--design-space", SPACE, "--grid", "2", "--episodes", "4",
                           "--total-steps", "2048", "--workers", "1", "--no-progress", "--out", str(tmp_path / "sw"),
-                          "--set", "n_env=4", "--set", "n_step=64"],
+                          "--set", "algorithm.n_env=4", "--set", "algorithm.n_step=64"],
                          capture_output=True, text=True, timeout=240, env=env, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     sweep = json.loads((tmp_path / "sw" / "sweep.json").read_text())

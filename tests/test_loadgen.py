@@ -26,14 +26,14 @@ def wire(kind: str, fields: dict) -> dict:
 def allocation(config, case, epoch: int, version: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     space = case.design_space
-    designs = space.lower + (space.upper - space.lower) * rng.random((config.n_env, space.dim))
-    return {"epoch": epoch, "valid_from_version": version, "n_env": config.n_env, "designs": designs,
-            "components": np.zeros(config.n_env, np.int32)}
+    designs = space.lower + (space.upper - space.lower) * rng.random((config.algorithm.n_env, space.dim))
+    return {"epoch": epoch, "valid_from_version": version, "n_env": config.algorithm.n_env, "designs": designs,
+            "components": np.zeros(config.algorithm.n_env, np.int32)}
 
 
 @pytest.fixture
 def setting():
-    config = build_config("smd", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 8})
+    config = build_config("smd", overrides={"algorithm.n_env": 8, "algorithm.n_step": 64, "algorithm.total_steps": 8 * 64 * 8})
     return config, get_case("smd")
 
 
@@ -106,9 +106,10 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     exactly total_steps, every round is split over all eight, nothing is rejected, and the
     optimiser reports as best the final component mean that scores highest, with its return."""
     count = 8
-    config = build_config("smd", overrides={"n_env": 32, "n_step": 64, "episode_steps": 64, "n_inner": 1,
-                                            "n_freeze": 1, "n_prune": 2,
-                                            "n_design": 4, "n_eval": 4, "total_steps": 32 * 64 * 12,
+    config = build_config("smd", overrides={"algorithm.n_env": 32, "algorithm.n_step": 64, "episode_steps": 64,
+                                            "algorithm.n_inner": 1, "algorithm.n_freeze": 1, "algorithm.n_prune": 2,
+                                            "algorithm.n_design": 4, "evaluation.n_eval": 4,
+                                            "algorithm.total_steps": 32 * 64 * 12,
                                             "ppo.update_epochs": 1})
     (tmp_path / "config.toml").write_text(to_toml(config))
     port = free_port()
@@ -130,7 +131,7 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     finally:
         procs.stop_all()
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["total_steps"] == config.total_steps and summary["workers"] == count
+    assert summary["total_steps"] == config.algorithm.total_steps and summary["workers"] == count
     assert summary["rejected_messages"] == {}
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     header = rows[0].split(",")
@@ -164,8 +165,8 @@ def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
     from coaegis.services.bus import zenoh_config
     from coaegis.services.keys import Keys
 
-    smd = build_config("smd", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 4})
-    ppf = build_config("ppf", overrides={"n_env": 8, "n_step": 64, "total_steps": 8 * 64 * 4})
+    smd = build_config("smd", overrides={"algorithm.n_env": 8, "algorithm.n_step": 64, "algorithm.total_steps": 8 * 64 * 4})
+    ppf = build_config("ppf", overrides={"algorithm.n_env": 8, "algorithm.n_step": 64, "algorithm.total_steps": 8 * 64 * 4})
     (tmp_path / "smd.toml").write_text(to_toml(smd))
     (tmp_path / "ppf.toml").write_text(to_toml(ppf))
     port = free_port()

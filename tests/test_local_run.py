@@ -103,8 +103,8 @@ def test_a_final_choice_of_12548_episodes_flown_block_by_block_completes(tmp_pat
     (The smd simulator flies a worker's whole share within the 2 s too, so this does not show
     the timeout; the glider's evaluations do, docs/results.md.)"""
     run_dir = tmp_path / "long-eval"
-    summary = run_short(run_dir, extra=("--set", "round_timeout_s=2", "--set", "final_candidates=48",
-                                        "--set", "final_episodes=256"))
+    summary = run_short(run_dir, extra=("--set", "transport.round_timeout_s=2", "--set", "evaluation.final_candidates=48",
+                                        "--set", "evaluation.final_episodes=256"))
     assert len(summary["final_candidates"]) == 48 * len(summary["final_components"])
     assert summary["best_eval_return"] == max([c["eval_return"] for c in summary["final_candidates"]]
                                               + [c["mean_eval_return"] for c in summary["final_components"]])
@@ -113,17 +113,18 @@ def test_a_final_choice_of_12548_episodes_flown_block_by_block_completes(tmp_pat
 def test_bad_config_names_the_field_and_starts_nothing(tmp_path):
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--set", "n_envs=3")
     assert result.returncode == 2 and "n_envs: unknown field" in result.stderr
-    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--set", "n_env=three")
-    assert result.returncode == 2 and "n_env: expected int" in result.stderr
+    assert "did you mean algorithm.n_env?" in result.stderr
+    result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--set", "algorithm.n_env=three")
+    assert result.returncode == 2 and "algorithm.n_env: expected int" in result.stderr
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--total-steps", "1000")
-    assert result.returncode == 2 and "total_steps: must be a multiple of n_env=16" in result.stderr
+    assert result.returncode == 2 and "algorithm.total_steps: must be a multiple of algorithm.n_env=16" in result.stderr
     result = coaegis("run", "ppf", "--run-dir", str(tmp_path / "bad"), "--set", "case_params.terminal_penatly=true")
     assert result.returncode == 2 and "case_params.terminal_penatly: unknown field (allowed: " in result.stderr
     assert "terminal_penalty, " in result.stderr  # the allowed fields are PPFParams'
     result = coaegis("run", "smd", "--run-dir", str(tmp_path / "bad"), "--mode", "fixed", "--design", "k=3,c=0")
     assert result.returncode == 2 and "'k': value 3 outside [-1, 1]" in result.stderr
     # co-design needs an episode to fit in an allocation epoch (ppf episodes are 512 steps)
-    result = coaegis("run", "ppf", "--run-dir", str(tmp_path / "bad"), "--set", "n_inner=1")
+    result = coaegis("run", "ppf", "--run-dir", str(tmp_path / "bad"), "--set", "algorithm.n_inner=1")
     assert result.returncode == 2 and "n_step: an allocation epoch of n_inner x n_step = 1 x 256" in result.stderr
     assert not (tmp_path / "bad").exists()
     # the optimiser started on its own (a cluster) refuses the same config before joining the bus
@@ -241,7 +242,7 @@ def test_a_learner_that_fails_is_restarted_and_the_others_wait_for_it(short_run,
     checkpoint, and the run ends with the uninterrupted run's summary."""
     _, reference = short_run
     run_dir = tmp_path / "failed"
-    proc = start_short_run(run_dir, 5, "--set", "round_timeout_s=2")
+    proc = start_short_run(run_dir, 5, "--set", "transport.round_timeout_s=2")
     learner, optimiser = (child_running(proc, m) for m in ("coaegis.services.learner",
                                                             "coaegis.services.design_optimiser"))
     os.kill(optimiser, signal.SIGSTOP)
@@ -295,8 +296,9 @@ def test_a_resumed_uniform_run_gives_the_uninterrupted_result(tmp_path):
 
 def test_ppf_case_runs_over_zenoh(tmp_path):
     result = coaegis("run", "ppf", "--workers", "2", "--run-dir", str(tmp_path / "ppf"), "--no-progress",
-                     "--set", "n_env=4", "--set", "n_design=2", "--set", "n_inner=1", "--set", "n_freeze=1",
-                     "--set", "n_prune=1", "--set", "n_eval=2", "--set", "episode_steps=256", "--total-steps", "4096")
+                     "--set", "algorithm.n_env=4", "--set", "algorithm.n_design=2", "--set", "algorithm.n_inner=1",
+                     "--set", "algorithm.n_freeze=1", "--set", "algorithm.n_prune=1", "--set", "evaluation.n_eval=2",
+                     "--set", "episode_steps=256", "--total-steps", "4096")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((tmp_path / "ppf" / "summary.json").read_text())
     assert summary["case"] == "ppf" and summary["total_steps"] == 4096
@@ -314,7 +316,7 @@ def test_resume_refuses_what_it_cannot_continue(short_run, tmp_path):
 def test_a_worker_joining_mid_run_gets_slots_at_the_next_round(tmp_path):
     run_dir = tmp_path / "joined"
     proc = subprocess.Popen([sys.executable, "-m", "coaegis.services.cli", "run", "smd", "--workers", "1", "--run-dir",
-                             str(run_dir), "--no-progress", "--set", "n_env=8", "--total-steps", "40960"],
+                             str(run_dir), "--no-progress", "--set", "algorithm.n_env=8", "--total-steps", "40960"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 90
     while metric_rows(run_dir) < 2:

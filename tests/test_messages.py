@@ -41,8 +41,8 @@ def samples() -> dict[str, dict]:
 
 
 def _build_samples() -> dict[str, dict]:
-    cfg = build_config("smd", overrides={"n_env": 4, "total_steps": 4 * 256 * 3, "n_step": 256, "n_design": 2,
-                                         "n_eval": 2})
+    cfg = build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.total_steps": 4 * 256 * 3,
+                                         "algorithm.n_step": 256, "algorithm.n_design": 2, "evaluation.n_eval": 2})
     case = get_case("smd")
     learner, optimiser = LearnerCore(cfg, case), OptimiserCore(cfg, case)
     optimiser.incarnation = learner.incarnation

@@ -34,9 +34,10 @@ from _browser import SKIP_BROWSER, network_urls, start_browser
 # goes on to 49152 so that monitors B and C, started once it is under way, have seconds to come up and
 # be asked for tokens before it ends (at 12288 the whole run took 2 s and could end first). After the
 # last prune it trains on the survivor's mean alone (final_phase = "fix"), which the page must show.
-SHORT = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "n_env=8", "--set", "n_design=4",
-         "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=4",
-         "--set", "final_phase=fix", "--total-steps", "49152"]
+SHORT = ["--seed", "0", "--workers", "2", "--no-progress", "--set", "algorithm.n_env=8",
+         "--set", "algorithm.n_design=4", "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1",
+         "--set", "algorithm.n_prune=2", "--set", "evaluation.n_eval=4", "--set", "evaluation.final_phase=fix",
+         "--total-steps", "49152"]
 TOTAL = int(SHORT[-1])
 VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
 RUN_TIMEOUT_S = 150.0

@@ -32,7 +32,8 @@ def free_port() -> int:
 
 
 def small_config():
-    return build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 128, "n_design": 2})
+    return build_config("smd", overrides={"algorithm.n_env": 4, "algorithm.n_step": 16, "algorithm.total_steps": 128,
+                                          "algorithm.n_design": 2})
 
 
 @pytest.fixture

@@ -18,8 +18,9 @@ from coaegis.services.report import figures
 from coaegis.services.report.cli import main as report_main
 from coaegis.services.report.data import RunData, load_run
 
-TINY = ["--workers", "1", "--no-progress", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
-        "--set", "n_freeze=1", "--set", "n_prune=2", "--set", "n_eval=2", "--total-steps", "8192"]
+TINY = ["--workers", "1", "--no-progress", "--set", "algorithm.n_env=8", "--set", "algorithm.n_design=4",
+        "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1", "--set", "algorithm.n_prune=2",
+        "--set", "evaluation.n_eval=2", "--total-steps", "8192"]
 STUDY = [(mode, seed) for mode in ("gmm", "uniform") for seed in (0, 1)]
 
 
@@ -393,7 +394,7 @@ def test_run_curve_ends_at_the_last_update_that_reported_an_episode():
     means = np.concatenate([np.array([-800.0, 1000.0] * 6), [np.nan, np.nan]])
     steps = np.arange(1, counts.size + 1) * 65536
     run = RunData(path=Path("r"), run_id="r", case="glider", mode="gmm", seed=0, total_steps=int(steps[-1]),
-                  config={"n_inner": 2}, metrics={"step": steps, "episodes_this_round": counts,
+                  config={"algorithm": {"n_inner": 2}}, metrics={"step": steps, "episodes_this_round": counts,
                                                   "mean_return_round": means})
     x, y = figures.run_curve(run)
     assert x[-1] == steps[11]  # the last update with episodes
@@ -403,7 +404,7 @@ def test_run_curve_ends_at_the_last_update_that_reported_an_episode():
     untrimmed = figures.smoothed_return(counts, means, window=4)
     assert not np.isclose(untrimmed[-2], whole) and not np.isclose(untrimmed[-1], untrimmed[-2])
     none = RunData(path=Path("r"), run_id="r", case="glider", mode="gmm", seed=0, total_steps=2,
-                   config={"n_inner": 2}, metrics={"step": steps[:2], "episodes_this_round": np.zeros(2),
+                   config={"algorithm": {"n_inner": 2}}, metrics={"step": steps[:2], "episodes_this_round": np.zeros(2),
                                                    "mean_return_round": np.full(2, np.nan)})
     assert figures.run_curve(none)[0].size == 0
 
@@ -415,8 +416,9 @@ def test_a_fixed_run_curve_ends_where_every_ending_episode_is_still_reported():
     after it hold only long, high-return ones. The curve stops at the cut, (1536 - 1024) x 128."""
     from coaegis.common.config import build_config
 
-    config = build_config("glider", overrides={"mode": "fixed", "design": "feather", "total_steps": 3 * 512 * 128,
-                                               "n_env": 128, "n_step": 512, "n_inner": 2}).to_dict()
+    config = build_config("glider", overrides={"mode": "fixed", "design": "feather", "algorithm.total_steps": 3 * 512 * 128,
+                                               "algorithm.n_env": 128, "algorithm.n_step": 512,
+                                               "algorithm.n_inner": 2}).to_dict()
     steps = np.array([1, 2, 3]) * 512 * 128.0
     metrics = {"step": steps, "episodes_this_round": np.array([110.0, 70.0, 10.0]),
                "mean_return_round": np.array([1500.0, 3000.0, 6000.0])}

@@ -83,7 +83,7 @@ def test_repeats_before_the_answer_are_ignored_and_after_it_answered(buses):  # 
     assert not set(core.round_message()["missing"].tolist()) & set(fragments[0]["slots"].tolist())
     deliver(learner, worker, learner.keys.round, "round",
             [core.round_message(), {**core.round_message(), "waiting_for": ["w1", "w2"],
-                                    "missing": np.arange(config.n_env, dtype=np.int32)}])
+                                    "missing": np.arange(config.algorithm.n_env, dtype=np.int32)}])
     collect(learner, fragments, 3)
     settle(learner)
     assert len(fragments) == 3

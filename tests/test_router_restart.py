@@ -51,7 +51,7 @@ def test_run_survives_a_router_restart(tmp_path, profile):
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    config = build_config("smd", overrides={"n_env": 8, "total_steps": 32768})
+    config = build_config("smd", overrides={"algorithm.n_env": 8, "algorithm.total_steps": 32768})
     (run_dir / "config.toml").write_text(to_toml(config))
     router = start_router(listen, tmp_path / "router.log", certs)
     common = ["--run", "rr", "--config", str(run_dir / "config.toml"), "--connect", endpoint,

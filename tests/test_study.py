@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from coaegis.common.config import to_toml
+from coaegis.common.config import replace, to_toml
 from runs import coaegis
 from coaegis.services.study import aggregate, markdown
 from coaegis.services.study.cli import run_study
@@ -50,7 +50,8 @@ def test_plan_is_seed_major_and_resolves_each_config(tmp_path):
     assert [r.name for r in runs] == ["smd-gmm-s0", "smd-fixed-s0", "smd-gmm-s1", "smd-fixed-s1"]
     assert all(r.run_dir == tmp_path / r.name for r in runs)
     for r in runs:
-        assert (r.config.mode, r.config.seed, r.config.total_steps, r.config.n_env) == (r.mode, r.seed, 4096, 8)
+        assert (r.config.mode, r.config.seed, r.config.algorithm.total_steps, r.config.algorithm.n_env) == \
+            (r.mode, r.seed, 4096, 8)
         assert r.config.design == (DESIGN if r.mode == "fixed" else "")
     assert parse_modes(" gmm, uniform,gmm ") == ("gmm", "uniform")
     assert seed_range(3) == (0, 1, 2)
@@ -125,13 +126,14 @@ def test_a_fixed_run_made_at_other_outer_loop_settings_is_the_same_run_and_a_gmm
     preset change in them leaves a sweep's finished and half-run points usable; a gmm run reads
     them, and is refused."""
     gmm0, fixed0, _, _ = plan(SPEC, tmp_path)
-    make_run_dir(fixed0, checkpoint=True, config=dataclasses.replace(fixed0.config, n_freeze=20, eval_max_batches=4))
+    make_run_dir(fixed0, checkpoint=True, config=replace(fixed0.config, algorithm={"n_freeze": 20},
+                                                         evaluation={"eval_max_batches": 4}))
     assert run_state(fixed0).action == "resume"
-    make_run_dir(fixed0, checkpoint=True, config=dataclasses.replace(fixed0.config, n_step=128))
+    make_run_dir(fixed0, checkpoint=True, config=replace(fixed0.config, algorithm={"n_step": 128}))
     with pytest.raises(StudyError, match="n_step=128 there"):
         run_state(fixed0)
-    make_run_dir(gmm0, checkpoint=True, config=dataclasses.replace(gmm0.config, n_freeze=20))
-    with pytest.raises(StudyError, match=f"n_freeze=20 there, {gmm0.config.n_freeze} here"):
+    make_run_dir(gmm0, checkpoint=True, config=replace(gmm0.config, algorithm={"n_freeze": 20}))
+    with pytest.raises(StudyError, match=f"n_freeze=20 there, {gmm0.config.algorithm.n_freeze} here"):
         run_state(gmm0)
 
 
@@ -141,22 +143,22 @@ def test_a_uniform_run_made_at_another_final_pruned_is_the_same_run_and_a_gmm_on
     run made at another outer-loop field, and a gmm run made at another final_pruned, are refused."""
     spec = dataclasses.replace(SPEC, modes=("gmm", "uniform"))
     gmm0, uniform0, _, _ = plan(spec, tmp_path)
-    make_run_dir(uniform0, checkpoint=True, config=dataclasses.replace(uniform0.config, final_pruned=True))
+    make_run_dir(uniform0, checkpoint=True, config=replace(uniform0.config, evaluation={"final_pruned": True}))
     assert run_state(uniform0).action == "resume"
-    make_run_dir(uniform0, checkpoint=True, config=dataclasses.replace(uniform0.config, final_episodes=6))
+    make_run_dir(uniform0, checkpoint=True, config=replace(uniform0.config, evaluation={"final_episodes": 6}))
     with pytest.raises(StudyError, match="final_episodes=6 there"):
         run_state(uniform0)
-    make_run_dir(gmm0, checkpoint=True, config=dataclasses.replace(gmm0.config, final_pruned=True))
+    make_run_dir(gmm0, checkpoint=True, config=replace(gmm0.config, evaluation={"final_pruned": True}))
     with pytest.raises(StudyError, match="final_pruned=True there, False here"):
         run_state(gmm0)
 
 
 def test_run_state_takes_one_design_spelled_two_ways_as_the_same_and_refuses_another(tmp_path):
     fixed0 = plan(SPEC, tmp_path)[1]
-    respelled = dataclasses.replace(fixed0.config, design="c=-0.20,k=0.50")  # same point, other text
+    respelled = replace(fixed0.config, design="c=-0.20,k=0.50")  # same point, other text
     make_run_dir(fixed0, checkpoint=True, config=respelled)
     assert run_state(fixed0).action == "resume"
-    moved = dataclasses.replace(fixed0.config, design="k=0.5,c=-0.25")
+    moved = replace(fixed0.config, design="k=0.5,c=-0.25")
     make_run_dir(fixed0, checkpoint=True, config=moved)
     with pytest.raises(StudyError, match="design='k=0.5,c=-0.25' there"):
         run_state(fixed0)
@@ -169,7 +171,7 @@ def test_run_argv_is_the_coaegis_run_command(tmp_path):
     head = [sys.executable, "-m", "coaegis.services.cli", "run"]
     assert run_argv(SPEC, fixed0, "start", 1, progress=False) == head + [
         "smd", "--mode", "fixed", "--seed", "0", "--run-dir", str(fixed0.run_dir), "--design", DESIGN,
-        "--total-steps", "4096", "--set", "n_env=8", "--workers", "1", "--no-progress"]
+        "--total-steps", "4096", "--set", "algorithm.n_env=8", "--workers", "1", "--no-progress"]
     assert "--design" not in run_argv(SPEC, gmm0, "start", 1, progress=True)
     assert run_argv(SPEC, gmm0, "resume", 2, progress=True) == head + ["--resume", str(gmm0.run_dir),
                                                                        "--workers", "2"]
@@ -236,8 +238,9 @@ def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     start-up, so on two cores that is faster than one after another) through the real CLI."""
     out = tmp_path / "study"
     args = ["study", "smd", "--seeds", "2", "--modes", "gmm,fixed", "--design", DESIGN, "--workers", "1",
-            "--parallel", "2", "--out", str(out), "--no-progress", "--total-steps", "4096", "--set", "n_env=8",
-            "--set", "n_design=4", "--set", "n_inner=1", "--set", "n_freeze=1", "--set", "n_eval=2",
+            "--parallel", "2", "--out", str(out), "--no-progress", "--total-steps", "4096", "--set", "algorithm.n_env=8",
+            "--set", "algorithm.n_design=4", "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1",
+            "--set", "evaluation.n_eval=2",
             "--evaluate", "4"]
     first = coaegis(*args, timeout=200)
     assert first.returncode == 0, first.stderr[-3000:]
@@ -347,7 +350,7 @@ def test_sweep_option_is_checked_before_anything_runs(tmp_path, capsys, extra, m
     dirs = {"SWEEP": fake_sweep_dir(tmp_path / "s1"), "OTHER_CASE": fake_sweep_dir(tmp_path / "s3", case="ppf"),
             "MISSING": tmp_path / "none"}
     out = tmp_path / "study"
-    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out)]
+    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "algorithm.n_env=8", "--out", str(out)]
     assert run_study(args + [str(dirs.get(x, x)) for x in extra]) == 2
     assert re.match(f"error: {message}", capsys.readouterr().err)
     assert not out.exists()
@@ -372,7 +375,7 @@ def test_a_sweep_trained_at_other_settings_than_a_retraining_is_refused(tmp_path
     assert retrain.load_landscape(sweep, spec)["p75"] == -500.0  # trained as a retraining would be
     (point / "config.toml").write_text(to_toml(build_config("smd", overrides={**trained, "ppo.anneal_lr": True})))
     out = tmp_path / "study"
-    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "n_env=8", "--out", str(out),
+    args = ["smd", "--seeds", "1", "--modes", "gmm", "--total-steps", "4096", "--set", "algorithm.n_env=8", "--out", str(out),
             "--evaluate", "4", "--sweep", str(sweep)]
     assert run_study(args) == 2
     err = capsys.readouterr().err
@@ -417,12 +420,12 @@ def test_a_uniform_run_trains_and_chooses_the_same_whatever_the_gmm_only_fields_
     final choice."""
     from coaegis.common.config import GMM_ONLY_FIELDS
 
-    other = {"final_pruned": "true"}
+    other = {"evaluation.final_pruned": "true"}
     assert set(other) == set(GMM_ONLY_FIELDS)
     base = ["run", "smd", "--mode", "uniform", "--workers", "1", "--no-progress", "--total-steps", "6144",
-            "--set", "n_env=8", "--set", "n_inner=1", "--set", "n_design=4"]
+            "--set", "algorithm.n_env=8", "--set", "algorithm.n_inner=1", "--set", "algorithm.n_design=4"]
     dirs = run_with_and_without(tmp_path, base, other)
-    assert tomllib.loads((dirs[1] / "config.toml").read_text())["final_pruned"] is True  # the field was set
+    assert tomllib.loads((dirs[1] / "config.toml").read_text())["evaluation"]["final_pruned"] is True  # set
     assert_trained_alike(dirs)
     summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
     assert summaries[0]["best_design"] == summaries[1]["best_design"]
@@ -435,15 +438,15 @@ def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path
     that differ in every one of them end with bit-identical policies and training metrics."""
     from coaegis.common.config import OUTER_LOOP_FIELDS
 
-    other = {"n_design": 3, "n_freeze": 7, "n_prune": 9, "prune_fraction": 0.25, "prune_min_length": 0.8,
-             "prune_min_return": 50.0, "eval_max_episodes": 96,
-             "eval_max_batches": 3, "eval_z": 1.5,
-             "eval_margin": 0.3, "final_candidates": 4, "final_pruned": "true", "final_episodes": 6,
-             "final_phase": "fix", "design_lr": 0.2, "design_steps_per_update": 2,
-             "outer_weights": "raw", "init_std_fraction": 0.3}
+    other = {"algorithm.n_design": 3, "algorithm.n_freeze": 7, "algorithm.n_prune": 9, "algorithm.prune_fraction": 0.25,
+             "algorithm.design_lr": 0.2, "algorithm.design_steps_per_update": 2, "algorithm.outer_weights": "raw",
+             "algorithm.init_std_fraction": 0.3, "evaluation.prune_min_length": 0.8,
+             "evaluation.prune_min_return": 50.0, "evaluation.eval_max_episodes": 96, "evaluation.eval_max_batches": 3,
+             "evaluation.eval_z": 1.5, "evaluation.eval_margin": 0.3, "evaluation.final_candidates": 4,
+             "evaluation.final_pruned": "true", "evaluation.final_episodes": 6, "evaluation.final_phase": "fix"}
     assert set(other) == set(OUTER_LOOP_FIELDS)
     base = ["run", "smd", "--mode", "fixed", "--design", "k=0.6,c=0.1", "--workers", "1", "--no-progress",
-            "--total-steps", "6144", "--set", "n_env=8", "--set", "n_inner=1"]
+            "--total-steps", "6144", "--set", "algorithm.n_env=8", "--set", "algorithm.n_inner=1"]
     dirs = run_with_and_without(tmp_path, base, other)
     assert_trained_alike(dirs)
 
@@ -503,8 +506,9 @@ def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     sweep = fake_sweep_dir(tmp_path / "sweep", p75=-2000.0, total_steps=2048, sets=("n_env=8", "n_eval=2"))
     out = tmp_path / "study"
     args = ["study", "smd", "--seeds", "2", "--modes", "gmm", "--workers", "1", "--out", str(out), "--no-progress",
-            "--total-steps", "4096", "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=1",
-            "--set", "n_freeze=1", "--set", "n_eval=2", "--evaluate", "4", "--sweep", str(sweep), "--parallel", "2"]
+            "--total-steps", "4096", "--set", "algorithm.n_env=8", "--set", "algorithm.n_design=4",
+            "--set", "algorithm.n_inner=1", "--set", "algorithm.n_freeze=1", "--set", "evaluation.n_eval=2",
+            "--evaluate", "4", "--sweep", str(sweep), "--parallel", "2"]
     result = coaegis(*args, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     study = json.loads((out / "study.json").read_text())

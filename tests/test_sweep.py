@@ -195,8 +195,8 @@ def test_tiny_sweep_end_to_end_then_nothing_reruns(tmp_path, short_run):
     session overlays the heat map in `coaegis report --sweep`."""
     out = tmp_path / "sweep"
     args = ["sweep", "smd", "--grid", "2x2", "--range", "c=-0.5:0.5", "--episodes", "4", "--workers", "1",
-            "--parallel", "2", "--out", str(out), "--no-progress", "--total-steps", "4096", "--set", "n_env=8",
-            "--set", "n_eval=2"]
+            "--parallel", "2", "--out", str(out), "--no-progress", "--total-steps", "4096", "--set", "algorithm.n_env=8",
+            "--set", "evaluation.n_eval=2"]
     first = coaegis(*args, timeout=240)
     assert first.returncode == 0, first.stderr[-3000:]
     sweep = json.loads((out / "sweep.json").read_text())

@@ -13,6 +13,7 @@ naming a factory `(episode_steps: int, params: Mapping | None) -> CaseSpec`.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
@@ -49,7 +50,8 @@ class CaseSpec:
     """Designs a user may give by name (e.g. the glider's "feather" baseline)."""
     preset: Mapping[str, Any] = field(default_factory=dict)
     """RunConfig fields of the case's preset (the paper's table of hyperparameters, and the
-    case's own run choices); a run's config file and --set override them."""
+    case's own run choices) by dotted name, e.g. {"algorithm.n_env": 8, "evaluation.n_eval": 4}
+    (common.config.FLAT_NAMES' flat names are read too); a run's config file and --set override them."""
     ppo_preset: Mapping[str, Any] = field(default_factory=dict)
     """PPOConfig fields the preset changes from PPOConfig's defaults (CleanRL's values)."""
     analysis: str | None = None
@@ -81,17 +83,18 @@ class CaseSpec:
             raise
 
 
-# The field types a run may override, as config._coerce checks them.
-SETTABLE_TYPES = ("bool", "int", "float", "str", "tuple[float, float]")
+# The field types a run may override, as the run config checks them.
+SETTABLE_TYPES = (bool, int, float, str, tuple[float, float])
 
 
-def settable_params(params) -> dict[str, str]:
-    """{field: type name} of the fields of a case's parameters (a dataclass instance) that a
-    run may override: the bool, int, float, str and (low, high) float-pair ones, and those its
-    class names in NAMED_VALUES ({field: {name: value}}), which a run sets by name (type str)."""
+def settable_params(params) -> dict[str, type]:
+    """{field: type} of the fields of a case's parameters (a dataclass instance) that a run may
+    override: the bool, int, float, str and (low, high) float-pair ones, and those its class
+    names in NAMED_VALUES ({field: {name: value}}), which a run sets by name (type str)."""
     named = getattr(type(params), "NAMED_VALUES", {})
-    kinds = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__) for f in dataclasses.fields(params)}
-    return {k: "str" if k in named else t for k, t in sorted(kinds.items()) if t in SETTABLE_TYPES or k in named}
+    kinds = typing.get_type_hints(type(params))
+    names = sorted(f.name for f in dataclasses.fields(params))
+    return {k: str if k in named else kinds[k] for k in names if k in named or kinds[k] in SETTABLE_TYPES}
 
 
 def with_overrides(params, overrides: Mapping | None):
@@ -113,9 +116,9 @@ def with_overrides(params, overrides: Mapping | None):
             if v not in named[k]:
                 raise ValueError(f"case_params.{k}: unknown {k} {v!r} (known: {', '.join(sorted(named[k]))})")
             changes[k] = named[k][v]
-        elif settable[k] == "float":
+        elif settable[k] is float:
             changes[k] = float(v)
-        elif settable[k].startswith("tuple"):
+        elif typing.get_origin(settable[k]) is tuple:
             changes[k] = tuple(float(x) for x in v)
         else:
             changes[k] = v
@@ -125,15 +128,20 @@ def with_overrides(params, overrides: Mapping | None):
         raise ValueError(f"case_params: {exc}") from None
 
 
+def algorithm_preset(**values: Any) -> dict[str, Any]:
+    """Preset entries of RunConfig's algorithm group: {"algorithm.NAME": value}."""
+    return {f"algorithm.{name}": value for name, value in values.items()}
+
+
 # The paper's table of co-design hyperparameters (appendix), one row per case; fields of a
 # preset that are not the paper's are commented where they are set.
 _PAPER_TABLE: dict[str, dict[str, Any]] = {
-    "smd": dict(total_steps=300_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=5,
-                prune_fraction=0.5, n_step=256),
-    "ppf": dict(total_steps=600_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=10,
-                prune_fraction=0.5, n_step=256),
-    "glider": dict(total_steps=6_000_000, n_env=128, n_design=16, n_freeze=10, n_inner=2, n_prune=10,
-                   prune_fraction=0.5, n_step=512),
+    "smd": algorithm_preset(total_steps=300_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=5,
+                            prune_fraction=0.5, n_step=256),
+    "ppf": algorithm_preset(total_steps=600_000, n_env=16, n_design=8, n_freeze=10, n_inner=3, n_prune=10,
+                            prune_fraction=0.5, n_step=256),
+    "glider": algorithm_preset(total_steps=6_000_000, n_env=128, n_design=16, n_freeze=10, n_inner=2, n_prune=10,
+                               prune_fraction=0.5, n_step=512),
 }
 
 
@@ -200,8 +208,9 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         # a component under the policy of its moment and never revisited, and the final policy
         # still flies some dropped designs best. In-run over seven seeds it changed no choice for
         # the worse and rescued the one seed whose survivor had walked off the good region.
-        preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4,
-                "final_candidates": 16, "final_episodes": 32, "final_pruned": True},
+        preset={**_PAPER_TABLE["glider"], "transport.learner_threads": 2, "algorithm.n_freeze": 20,
+                "algorithm.n_prune": 5, "evaluation.eval_max_batches": 4, "evaluation.final_candidates": 16,
+                "evaluation.final_episodes": 32, "evaluation.final_pruned": True},
         ppo_preset=dict(anneal_lr=False),
         analysis="coaegis.services.analysis_cli:analyse_glider_command",
         report_figures="coaegis.services.report.cli:glider_figures",

@@ -28,6 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
+from coaegis.common.cases import algorithm_preset
 from coaegis.common.cases.slots import SlotBatch
 from coaegis.common.design_space import DesignParameter, DesignSpace
 
@@ -318,5 +319,5 @@ def generic_preset(episode_steps: int) -> dict:
     n_inner = 3
     per_round = -(-episode_steps // n_inner)
     n_step = max(256, -(-per_round // 64) * 64)
-    return dict(total_steps=300_000, n_env=16, n_design=8, n_freeze=10, n_inner=n_inner, n_prune=5,
-                prune_fraction=0.5, n_step=n_step)
+    return algorithm_preset(total_steps=300_000, n_env=16, n_design=8, n_freeze=10, n_inner=n_inner, n_prune=5,
+                            prune_fraction=0.5, n_step=n_step)

@@ -46,10 +46,10 @@ class OptimiserCore:
         self.torch_gen = torch.Generator().manual_seed(config.seed * 7919 + 1002)
         self.mixture: GaussianMixture | None = None
         if self.mode == "gmm":
-            self.mixture = GaussianMixture(self.space, config.n_design, self.np_rng,
-                                           init_std_fraction=config.init_std_fraction, lr=config.design_lr,
-                                           steps_per_update=config.design_steps_per_update,
-                                           weights=config.outer_weights)
+            self.mixture = GaussianMixture(self.space, config.algorithm.n_design, self.np_rng,
+                                           init_std_fraction=config.algorithm.init_std_fraction, lr=config.algorithm.design_lr,
+                                           steps_per_update=config.algorithm.design_steps_per_update,
+                                           weights=config.algorithm.outer_weights)
         elif self.mode == "fixed":
             self.fixed_design = case.parse_design(config.design)
         self.allocation: dict | None = None
@@ -85,8 +85,8 @@ class OptimiserCore:
         out = []
         for slot, index, ret, length in zip(req["episode_slots"].tolist(), req["episode_indices"].tolist(),
                                             req["episode_returns"].tolist(), req["episode_lengths"].tolist()):
-            if slot >= self.config.n_env:
-                raise ValueError(f"episode of slot {slot} beyond n_env={self.config.n_env}")
+            if slot >= self.config.algorithm.n_env:
+                raise ValueError(f"episode of slot {slot} beyond n_env={self.config.algorithm.n_env}")
             out.append({"slot": slot, "index": index, "return": ret, "length": length,
                         "component": int(self.allocation["components"][slot])})
         return out
@@ -119,7 +119,7 @@ class OptimiserCore:
             return True
         if self.mode == "fixed":
             return False
-        return version % self.config.n_inner == 0 and version > self.allocation["valid_from_version"]
+        return version % self.config.algorithm.n_inner == 0 and version > self.allocation["valid_from_version"]
 
     @property
     def in_final_phase(self) -> bool:
@@ -127,7 +127,8 @@ class OptimiserCore:
         once chosen, the best of its mean and draws ("choose"). Train on that design alone."""
         if not (self.mode == "gmm" and bool(self.prune_events) and self.mixture.n_live == 1):
             return False
-        return self.config.final_phase == "fix" or (self.config.final_phase == "choose" and self.choice is not None)
+        return self.config.evaluation.final_phase == "fix" or (self.config.evaluation.final_phase == "choose"
+                                                               and self.choice is not None)
 
     def final_design_state(self) -> dict | None:
         """The final phase's one design for the distribution state, or None outside it: the design
@@ -147,7 +148,7 @@ class OptimiserCore:
 
     def choice_due(self) -> bool:
         """final_phase = "choose": the last prune has left one component and no design is chosen yet."""
-        return (self.mode == "gmm" and self.config.final_phase == "choose" and bool(self.prune_events)
+        return (self.mode == "gmm" and self.config.evaluation.final_phase == "choose" and bool(self.prune_events)
                 and self.mixture.n_live == 1 and self.choice is None)
 
     def end_outer_iteration(self, step: int, version: int, episodes: list[dict]) -> dict:
@@ -172,11 +173,11 @@ class OptimiserCore:
 
     def prune_due(self) -> bool:
         return (self.mode == "gmm" and self.past_freeze and self.mixture.n_live > 1
-                and self.outer_iterations % self.config.n_prune == 0)
+                and self.outer_iterations % self.config.algorithm.n_prune == 0)
 
     def new_allocation(self, version: int) -> dict:
         """Sample a design for every slot from its component (gmm), by LHS (uniform) or the fixed one."""
-        n = self.config.n_env
+        n = self.config.algorithm.n_env
         if self.in_final_phase:
             (survivor,) = self.mixture.live_ids
             components = np.full(n, survivor, np.int32)
@@ -210,8 +211,8 @@ class OptimiserCore:
         """Build the evaluation request: N_eval fresh designs per live component (and, at the end,
         each component's mean design and its final_candidates designs, and with final_pruned each
         pruned component's mean, each on final_episodes episodes), spread evenly over the live workers."""
-        n_eval, n_candidates = self.config.n_eval, self.config.final_candidates
-        n_final = self.config.final_episodes or n_eval  # episodes per candidate of the final choice
+        n_eval, n_candidates = self.config.evaluation.n_eval, self.config.evaluation.final_candidates
+        n_final = self.config.evaluation.final_episodes or n_eval  # episodes per candidate of the final choice
         groups: list[tuple[str, int, np.ndarray]] = []  # (what, component, designs)
         if self.mode == "gmm":
             for c in self.mixture.live_ids:
@@ -225,12 +226,12 @@ class OptimiserCore:
                     elif n_candidates:  # drawn only when asked, so that a run without them keeps its draws
                         _, candidates = self.mixture.sample(np.full(n_candidates, c), self.torch_gen)
                         groups += [("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in candidates]
-            if final and self.config.final_pruned:  # never with final_phase=choose (RunConfig refuses it)
+            if final and self.config.evaluation.final_pruned:  # never with final_phase=choose (RunConfig refuses it)
                 # each pruned component's mean where its prune left it, judged again by the final policy
                 groups += [("pruned", k["id"], np.repeat(self.space.clip(np.array(k["mean"]))[None], n_final, axis=0))
                            for k in self.mixture.components() if not k["live"]]
         elif self.mode == "uniform":
-            for c, d in enumerate(self.space.latin_hypercube(self.config.n_design, self.np_rng)):
+            for c, d in enumerate(self.space.latin_hypercube(self.config.algorithm.n_design, self.np_rng)):
                 groups.append(("mean", c, np.repeat(d[None], n_final, axis=0)))
         else:
             groups.append(("mean", 0, np.repeat(self.fixed_design[None], n_final, axis=0)))
@@ -240,10 +241,10 @@ class OptimiserCore:
     def start_choice(self, workers: list[str]) -> dict:
         """final_phase = "choose", after the last prune: the survivor's mean and final_candidates
         designs drawn from it, each on final_episodes episodes (common random numbers)."""
-        n_final = self.config.final_episodes or self.config.n_eval
+        n_final = self.config.evaluation.final_episodes or self.config.evaluation.n_eval
         (c,) = self.mixture.live_ids
         mean = self.space.clip(np.array(self.mixture.components()[c]["mean"]))
-        _, drawn = self.mixture.sample(np.full(self.config.final_candidates, c), self.torch_gen)
+        _, drawn = self.mixture.sample(np.full(self.config.evaluation.final_candidates, c), self.torch_gen)
         groups = [("mean", c, np.repeat(mean[None], n_final, axis=0)),
                   *(("candidate", c, np.repeat(d[None], n_final, axis=0)) for d in drawn)]
         self.eval_batches = []
@@ -286,26 +287,26 @@ class OptimiserCore:
         returns = self._group_arrays("samples")
         if self.unready_reasons({c: float(r.mean()) for c, r in returns.items()}):
             return False  # the prune will be postponed: more episodes would not change that
-        n_drop = GaussianMixture.n_to_prune(len(returns), self.config.prune_fraction)
-        return bool(unresolved_pairs(returns, n_drop, self.config.eval_z, self._eval_margin(returns)))
+        n_drop = GaussianMixture.n_to_prune(len(returns), self.config.algorithm.prune_fraction)
+        return bool(unresolved_pairs(returns, n_drop, self.config.evaluation.eval_z, self._eval_margin(returns)))
 
     def eval_batch_cap(self) -> int:
         """The most batches this prune evaluation may fly: eval_max_batches, raised by the episode
         budget eval_max_episodes to as many batches of n_eval per live component as it pays for."""
-        by_budget = self.config.eval_max_episodes // (self.mixture.n_live * self.config.n_eval)
-        return max(self.config.eval_max_batches, by_budget)
+        by_budget = self.config.evaluation.eval_max_episodes // (self.mixture.n_live * self.config.evaluation.n_eval)
+        return max(self.config.evaluation.eval_max_batches, by_budget)
 
     def _eval_margin(self, returns: dict[int, np.ndarray]) -> float:
         pooled = np.concatenate(list(returns.values()))
         pooled = pooled[np.isfinite(pooled)]
-        return self.config.eval_margin * float(pooled.std(ddof=1)) if pooled.size > 1 else 0.0
+        return self.config.evaluation.eval_margin * float(pooled.std(ddof=1)) if pooled.size > 1 else 0.0
 
     def extend_evaluation(self, workers: list[str]) -> dict:
         """The next batch of a prune evaluation: N_eval new designs per live component on N_eval new
         episode seeds (shared by the components, as in the first batch)."""
         ev = self.evaluation
         self.eval_batches.append((ev["groups"], {"returns": ev["returns"], "lengths": ev["lengths"]}))
-        groups = [("samples", c, self.mixture.sample(np.full(self.config.n_eval, c), self.torch_gen)[1])
+        groups = [("samples", c, self.mixture.sample(np.full(self.config.evaluation.n_eval, c), self.torch_gen)[1])
                   for c in self.mixture.live_ids]
         return self._request(groups, workers, "prune")
 
@@ -377,16 +378,16 @@ class OptimiserCore:
         mean evaluation return and length_share(), if already computed."""
         reasons = []
         best_length = max((self.length_share() if shares is None else shares).values())
-        if best_length < self.config.prune_min_length:
+        if best_length < self.config.evaluation.prune_min_length:
             reasons.append(f"evaluation episodes lasted at most {100 * best_length:.0f}% of the limit on average, "
-                           f"{100 * self.config.prune_min_length:.0f}% needed")
-        if self.config.prune_min_return is not None:
+                           f"{100 * self.config.evaluation.prune_min_length:.0f}% needed")
+        if self.config.evaluation.prune_min_return is not None:
             if scores is None:
                 scores = {c: float(r.mean()) for c, r in self._group_arrays("samples").items()}
             best_return = max(scores.values())
-            if best_return < self.config.prune_min_return:
+            if best_return < self.config.evaluation.prune_min_return:
                 reasons.append(f"the best component returned {best_return:,.1f} on average, "
-                               f"{self.config.prune_min_return:,.1f} needed")
+                               f"{self.config.evaluation.prune_min_return:,.1f} needed")
         return reasons
 
     def finish_prune_evaluation(self) -> list[int]:
@@ -403,21 +404,21 @@ class OptimiserCore:
         if self.prune_postponed:
             self.postponed_prunes.append({"step": self.step, "version": self.version, **lived,
                                           "best_length_share": max(lived["length_share"].values()),
-                                          "needed": self.config.prune_min_length,
+                                          "needed": self.config.evaluation.prune_min_length,
                                           "best_return": max(scores.values()),
-                                          "needed_return": self.config.prune_min_return,
+                                          "needed_return": self.config.evaluation.prune_min_return,
                                           "reason": "; ".join(reasons),
                                           "eval_returns": {str(c): r for c, r in scores.items()}})
             self.evaluation, self.evaluating, self.eval_batches = None, False, []
             return []
-        pruned = self.mixture.prune(scores, self.config.prune_fraction, step=self.step)
+        pruned = self.mixture.prune(scores, self.config.algorithm.prune_fraction, step=self.step)
         self.prune_events.append({"step": self.step, "version": self.version, "pruned": pruned,
                                   "survivors": self.mixture.live_ids,
                                   "eval_returns": {str(c): r for c, r in scores.items()}, **lived,
                                   "components": component_records(arrays, pruned),
                                   "batches": len(self.eval_batches) + 1,
                                   "unresolved": [list(p) for p in unresolved_pairs(
-                                      arrays, len(pruned), self.config.eval_z, self._eval_margin(arrays))]})
+                                      arrays, len(pruned), self.config.evaluation.eval_z, self._eval_margin(arrays))]})
         self.evaluation, self.evaluating, self.eval_batches = None, False, []
         return pruned
 
@@ -461,9 +462,9 @@ class OptimiserCore:
         best_design, best_return = max(candidates, key=lambda c: c[1])
         self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return,
                              "eval_steps": self.eval_steps}
-        if self.mode == "gmm" and self.config.final_candidates and self.choice is None:
+        if self.mode == "gmm" and self.config.evaluation.final_candidates and self.choice is None:
             self.final_report["candidates"] = drawn
-        if self.mode == "gmm" and self.config.final_pruned:
+        if self.mode == "gmm" and self.config.evaluation.final_pruned:
             self.final_report["pruned_candidates"] = pruned
         if self.choice is not None:
             self.final_report["choice"] = self.choice

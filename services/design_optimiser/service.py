@@ -161,13 +161,13 @@ class OptimiserService:
     def evaluate(self, start) -> None:
         """Evaluate the request start(workers) builds (a prune's, the final choice's, the end's),
         then batch after batch while the core asks for more (adaptive prune evaluation)."""
-        pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
+        pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.transport.round_timeout_s,
                    "a live rollout worker to evaluate on", self.stop)
         request = start(sorted(self.workers))
         self.publish_state()
         self.run_evaluation(request)
         while self.core.more_evaluation_needed():
-            pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.round_timeout_s,
+            pump_until(self.bus, self.handle, lambda: bool(self.workers), self.config.transport.round_timeout_s,
                        "a live rollout worker to evaluate on", self.stop)
             self.run_evaluation(self.core.extend_evaluation(sorted(self.workers)))
 
@@ -185,7 +185,7 @@ class OptimiserService:
             self.bus.put_bytes(self.bus.keys.eval_request,
                                messages.encode("eval_request", dict(request, assignment=owing)))
 
-        pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
+        pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.transport.round_timeout_s,
                    "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0,
                    progress=self.core.eval_items_done)  # workers answer block by block: a long evaluation progresses
 
@@ -224,7 +224,7 @@ class OptimiserService:
         state = self.core.state_dict()
         atomic_torch_save(state, self.checkpoints / f"optimiser-v{self.core.version:08d}.pt")
         atomic_torch_save(state, self.checkpoints / "optimiser.pt")
-        keep = max(self.config.checkpoint_every // self.config.n_inner + 3, 4)
+        keep = max(self.config.transport.checkpoint_every // self.config.algorithm.n_inner + 3, 4)
         for old in sorted(self.checkpoints.glob("optimiser-v*.pt"))[:-keep]:
             old.unlink(missing_ok=True)
 

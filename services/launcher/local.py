@@ -191,13 +191,13 @@ def run_local(config: RunConfig, workers: int, run_dir: Path | None = None, run_
     supervisor = Supervisor(child_specs(run_dir, run_id, config_path, hub, workers, startup_timeout, resume),
                             lead="learner", finished=lambda: (run_dir / "summary.json").exists(),
                             env={**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"})
-    print(f"run {run_id}: {config.case} mode={config.mode} seed={config.seed} steps={config.total_steps:,} "
+    print(f"run {run_id}: {config.case} mode={config.mode} seed={config.seed} steps={config.algorithm.total_steps:,} "
           f"workers={workers}\nrun directory: {run_dir}", file=sys.stderr, flush=True)
 
     interrupted = []
     previous = signal.signal(signal.SIGINT, lambda s, f: interrupted.append(s))
     previous_term = signal.signal(signal.SIGTERM, lambda s, f: interrupted.append(s))
-    bar = Progress(config.total_steps, progress)
+    bar = Progress(config.algorithm.total_steps, progress)
     session = None
     try:
         # The launcher's own session is the hub every child dials (with --insecure, gossip then

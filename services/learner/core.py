@@ -39,7 +39,7 @@ class FragmentRejected(Exception):
 class LearnerCore:
     def __init__(self, config: RunConfig, case: CaseSpec):
         self.config, self.case = config, case
-        self.ppo = PPOLearner(case.obs_dim, case.design_space.dim, case.act_dim, config.n_env, config.ppo,
+        self.ppo = PPOLearner(case.obs_dim, case.design_space.dim, case.act_dim, config.algorithm.n_env, config.ppo,
                               total_updates=config.num_rounds, seed=config.seed)
         self.incarnation = secrets.token_hex(4)  # new on every start, so workers notice a resume
         self.version = 0  # policy version = PPO updates done = index of the next round
@@ -52,13 +52,13 @@ class LearnerCore:
         self.ever_assigned: dict[str, set[int]] = {}  # this round: worker -> every slot it was given
         self.pieces: list[dict] = []
         self.round_timelines: dict[str, dict[str, float]] = {}  # worker -> seconds per phase, last round
-        self.done = np.zeros(config.n_env, bool)
+        self.done = np.zeros(config.algorithm.n_env, bool)
         self.recent_returns: list[float] = []
         self.started = time.monotonic()
 
     @property
     def finished(self) -> bool:
-        return self.step >= self.config.total_steps
+        return self.step >= self.config.algorithm.total_steps
 
     # --- a round ---------------------------------------------------------------------------
     def weights_message(self) -> dict:
@@ -81,24 +81,24 @@ class LearnerCore:
         the workers it waits for (here all of them; see round_message)."""
         if not workers:
             raise ValueError("no live workers to assign slots to")
-        if allocation["n_env"] != self.config.n_env:
-            raise ValueError(f"allocation has {allocation['n_env']} slots, run has n_env={self.config.n_env}")
+        if allocation["n_env"] != self.config.algorithm.n_env:
+            raise ValueError(f"allocation has {allocation['n_env']} slots, run has n_env={self.config.algorithm.n_env}")
         if allocation["epoch"] != self.episodes_epoch:
             self.epoch_episodes = {f: [] for f in _EPISODE_FIELDS}
             self.episodes_epoch = allocation["epoch"]
-        self.assignment = rebalance(self.assignment, workers, self.config.n_env)
+        self.assignment = rebalance(self.assignment, workers, self.config.algorithm.n_env)
         self.plan = {
             "version": self.version, "incarnation": self.incarnation, "revision": 0,
             "n_steps": self.config.round_steps(self.version),
             "assignment": dict(self.assignment),
             "waiting_for": sorted(self.assignment),
-            "missing": np.arange(self.config.n_env, dtype=np.int32),
+            "missing": np.arange(self.config.algorithm.n_env, dtype=np.int32),
             "allocation": {"epoch": allocation["epoch"], "valid_from_version": allocation["valid_from_version"],
                            "n_env": allocation["n_env"], "designs": allocation["designs"],
                            "components": allocation["components"]},
         }
         self.ever_assigned = {w: set(s.tolist()) for w, s in self.assignment.items()}
-        self.pieces, self.done = [], np.zeros(self.config.n_env, bool)
+        self.pieces, self.done = [], np.zeros(self.config.algorithm.n_env, bool)
         return self.plan
 
     def reassign(self, workers: list[str]) -> dict | None:
@@ -113,7 +113,8 @@ class LearnerCore:
         if not orphaned:
             return None
         kept = {w: s for w, s in plan["assignment"].items() if w in live}
-        revised = rebalance(kept, workers, self.config.n_env) if kept else rebalance({}, workers, self.config.n_env)
+        revised = rebalance(kept, workers, self.config.algorithm.n_env) if kept else rebalance({}, workers,
+                                                                                               self.config.algorithm.n_env)
         plan["assignment"] = revised
         plan["revision"] += 1
         self.assignment = revised

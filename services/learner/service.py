@@ -163,7 +163,8 @@ class LearnerService:
         """Until every slot's fragment is in. Re-sends weights and round while waiting; with no
         live worker it waits (saying so every 10 s) up to peer_wait_s for one to join."""
         cfg, keys = self.config, self.bus.keys
-        wait = Wait(f"round {self.core.version}", lambda: cfg.round_timeout_s if self.workers else cfg.peer_wait_s,
+        wait = Wait(f"round {self.core.version}",
+                    lambda: cfg.transport.round_timeout_s if self.workers else cfg.transport.peer_wait_s,
                     self.stop, fail=lambda limit: f"round {self.core.version}: no progress for {limit:.0f} s "
                                                   f"(waiting for {self.core.missing_workers()}, {len(self.workers)} live)",
                     note=lambda: None if self.workers else
@@ -204,7 +205,7 @@ class LearnerService:
                    self.startup_timeout, f"the design optimiser and {self.min_workers} rollout worker(s)", self.stop,
                    on_idle=on_idle, idle_every=0.5)
         log.info("starting at step %d: %d worker(s) live, %d rounds of %d x %d steps", self.core.step,
-                 len(self.workers), cfg.num_rounds, cfg.n_step, cfg.n_env)
+                 len(self.workers), cfg.num_rounds, cfg.algorithm.n_step, cfg.algorithm.n_env)
         resume_step = self.core.step if self.resumed else None
         recorder = RunRecorder(self.run_dir, resume_step=resume_step)
         timeline = TimelineRecorder(self.run_dir, resume_step=resume_step)
@@ -224,7 +225,7 @@ class LearnerService:
                 with clock.timing("publish"):
                     # Checkpoint only where the optimiser has one too: the start of an outer iteration.
                     at_epoch_start = allocation["valid_from_version"] == self.core.version
-                    if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
+                    if at_epoch_start and self.core.version - last_checkpoint >= cfg.transport.checkpoint_every:
                         self.core.checkpoint(self.checkpoint_path)
                         last_checkpoint = self.core.version
                 while not self.workers:
@@ -302,7 +303,7 @@ class LearnerService:
                 self.optimiser_alive = False
 
     def wait_for_worker(self) -> None:
-        wait = Wait("a rollout worker", self.config.peer_wait_s, self.stop,
+        wait = Wait("a rollout worker", self.config.transport.peer_wait_s, self.stop,
                     fail=lambda limit: f"no rollout worker joined within {limit:.0f} s",
                     note=lambda: "no live rollout worker; waiting for one to join")
         resend_at = 0.0
@@ -323,8 +324,8 @@ class LearnerService:
         fields = {"version": self.core.version, "step": self.core.step, "incarnation": self.core.incarnation,
                   **self.core.episodes_message()}
         cfg = self.config
-        wait = Wait(f"the design optimiser's {kind}", lambda: cfg.round_timeout_s if self.optimiser_alive
-                    else cfg.peer_wait_s, self.stop,
+        wait = Wait(f"the design optimiser's {kind}", lambda: cfg.transport.round_timeout_s if self.optimiser_alive
+                    else cfg.transport.peer_wait_s, self.stop,
                     fail=lambda limit: f"the design optimiser did not answer the {kind} request for version "
                                        f"{self.core.version} within {limit:.0f} s",
                     note=lambda: None if self.optimiser_alive else
@@ -333,7 +334,7 @@ class LearnerService:
         seen = 0
         while True:
             reply = self.bus.request(key, f"{kind}_request", fields, reply_kind,
-                                     timeout=cfg.round_timeout_s if self.optimiser_alive else 2.0)
+                                     timeout=cfg.transport.round_timeout_s if self.optimiser_alive else 2.0)
             if reply is not None:
                 return reply
             while (event := self.next_event(0.0)) is not None:
@@ -357,7 +358,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     setup_logging("learner", args.log_level)
     config = load_config(args)
-    torch.set_num_threads(config.learner_threads)  # the PPO update's threads (see RunConfig)
+    torch.set_num_threads(config.transport.learner_threads)  # the PPO update's threads (see RunConfig)
     with open_bus(args) as bus:
         try:
             LearnerService(config, bus, Path(args.run_dir), args.min_workers, args.startup_timeout, args.resume).run()

@@ -13,6 +13,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from coaegis.common.config import ConfigError, nested
 from coaegis.services.monitor.core import MonitorState
 
 
@@ -59,9 +60,11 @@ def read_summary(run_dir: Path) -> dict | None:
 
 
 def read_config(run_dir: Path) -> dict:
+    """The run directory's config.toml in the nested shape of RunConfig.to_dict (whichever
+    spelling the file has; common.config.nested), or {} if there is none to read."""
     try:
-        return tomllib.loads((Path(run_dir) / "config.toml").read_text())
-    except (OSError, tomllib.TOMLDecodeError):
+        return nested(tomllib.loads((Path(run_dir) / "config.toml").read_text()))
+    except (OSError, tomllib.TOMLDecodeError, ConfigError):
         return {}
 
 
@@ -86,7 +89,7 @@ class ReplaySource:
         self.events = timeline(read_states(self.run_dir), read_metrics(self.run_dir))
         self.summary = read_summary(self.run_dir)
         config = read_config(self.run_dir)
-        self.total_steps = config.get("total_steps") or (self.summary or {}).get("total_steps")
+        self.total_steps = config.get("algorithm", {}).get("total_steps") or (self.summary or {}).get("total_steps")
         self.run_id = (self.summary or {}).get("run") or self.run_dir.name
         self.duration, self.clock = max(float(duration), 0.0), clock
         self.started: float | None = None

@@ -95,7 +95,7 @@ class LiveSource:
 
     # --- set-up ----------------------------------------------------------------------------
     def new_state(self) -> MonitorState:
-        total = read_config(self.run_dir).get("total_steps") if self.run_dir is not None else None
+        total = read_config(self.run_dir).get("algorithm", {}).get("total_steps") if self.run_dir is not None else None
         return MonitorState(run=self.wanted_run, total_steps=total, source="live")
 
     def _endpoints(self) -> list[str] | None:
@@ -116,7 +116,7 @@ class LiveSource:
             if self.wanted_run is None:
                 self.wanted_run = read_run_id(self.run_dir)  # the launcher's run.json names the run
             if state.total_steps is None:  # a monitor started before the run: config.toml is there now
-                state.total_steps = read_config(self.run_dir).get("total_steps")
+                state.total_steps = read_config(self.run_dir).get("algorithm", {}).get("total_steps")
         mode, config_file = self.mode, self.config_file
         if self.run_dir is not None and self.hub is not None and embedded.is_secure(self.hub) and not config_file:
             try:  # the embedded run's hub admits the monitor role only: its file is in the run directory

@@ -23,6 +23,7 @@ class RunData:
     seed: int | None
     total_steps: int | None
     config: dict = field(default_factory=dict)
+    """Its config.toml, nested as RunConfig.to_dict is ({"algorithm": {"n_inner": 3}, ...})."""
     summary: dict | None = None
     metrics: dict[str, np.ndarray] = field(default_factory=dict)
     states: list[dict] = field(default_factory=list)
@@ -63,5 +64,6 @@ def load_run(path: str | Path) -> RunData:
     mode = s.get("mode") or config.get("mode") or (states[-1]["mode"] if states else "?")
     return RunData(path=path, run_id=s.get("run") or path.name, case=s.get("case") or config.get("case") or "?",
                    mode=mode, seed=s.get("seed", config.get("seed")),
-                   total_steps=s.get("total_steps") or config.get("total_steps"), config=config, summary=summary,
+                   total_steps=s.get("total_steps") or config.get("algorithm", {}).get("total_steps"), config=config,
+                   summary=summary,
                    metrics=metrics, states=states)

@@ -58,7 +58,7 @@ def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> t
         raise EvaluateError(f"{run_dir}: no checkpoints/learner.pt (the run has not checkpointed)")
     state = torch.load(checkpoint, weights_only=False)
     space = case.design_space
-    learner = PPOLearner(case.obs_dim, space.dim, case.act_dim, config.n_env, config.ppo, total_updates=1)
+    learner = PPOLearner(case.obs_dim, space.dim, case.act_dim, config.algorithm.n_env, config.ppo, total_updates=1)
     learner.load_state_dict(state["ppo"])
     return config, case, policy_from_state(learner.policy_state(), case.obs_dim, space.dim, case.act_dim, config.ppo)
 
@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> None:
 
             summary, config, case, policy, _ = ready
             choice = choose_design(case, policy, summary, config.mode, args.choose,
-                                   args.choose_episodes or config.n_eval, config.seed,
+                                   args.choose_episodes or config.evaluation.n_eval, config.seed,
                                    pruned[i] if args.choose_pruned else ())
             ready = (summary, config, case, policy, choice.pop("design"))
             picked = choice["candidates"][choice["chosen"]]

@@ -87,7 +87,7 @@ def smoothing_rounds(run: RunData) -> int:
     episodes (mean_return_100) then alternates between that burst and the few episodes that end
     between bursts, and zigzags with a period of N_inner updates that says nothing about learning.
     A window of whole outer iterations always holds complete bursts."""
-    return SMOOTHING_EPOCHS * max(1, int(run.config.get("n_inner", 1)))
+    return SMOOTHING_EPOCHS * max(1, int(run.config.get("algorithm", {}).get("n_inner", 1)))
 
 
 def smoothed_return(episodes: np.ndarray, mean_returns: np.ndarray, window: int) -> np.ndarray:
@@ -135,7 +135,7 @@ def complete_until(run: RunData) -> float:
         limit = config.case_spec().episode_steps
     except ConfigError:  # a config this code cannot rebuild: no cut
         return math.inf
-    return float(config.total_steps - limit * config.n_env)  # total_steps is a multiple of n_env
+    return float(config.algorithm.total_steps - limit * config.algorithm.n_env)  # total_steps is a multiple of n_env
 
 
 def reward_figure(runs: list[RunData]) -> Figure:

@@ -286,7 +286,7 @@ class WorkerCore:
     # the same shape on every worker, so a slot's floats do not depend on how many workers share
     # the run (a matrix product's rounding can depend on its row count).
     def _pad(self, slots: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        full = np.zeros((self.config.n_env, *rows.shape[1:]), rows.dtype)
+        full = np.zeros((self.config.algorithm.n_env, *rows.shape[1:]), rows.dtype)
         full[slots] = rows
         return full
 
@@ -314,7 +314,7 @@ class WorkerCore:
         if items is None or len(items) == 0 or self.policy_version != request["version"] \
                 or request["incarnation"] != self.incarnation:
             return
-        n = eval_block(self.config.n_env)
+        n = eval_block(self.config.algorithm.n_env)
         results = []
         for block in np.unique(items // n):
             chunk = items[items // n == block]

@@ -49,7 +49,7 @@ class WorkerService:
         self.rival_wait_s = RIVAL_WAIT_S
         self.learner_lost_at: float | None = None
         self.said_waiting = False
-        self.peer_wait_s = config.peer_wait_s
+        self.peer_wait_s = config.transport.peer_wait_s
         self.exit_code: int | None = None
         self.stop = StopFlag()
         keys = bus.keys

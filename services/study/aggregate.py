@@ -80,7 +80,7 @@ def paired(records: list[dict], a: str, b: str) -> dict:
 
 def aggregate(spec: StudySpec, runs: list[PlannedRun], records: list[dict]) -> dict:
     out = {"case": spec.case, "seeds": list(spec.seeds), "modes": list(spec.modes), "design": spec.design,
-           "total_steps": runs[0].config.total_steps if runs else spec.total_steps, "set": list(spec.sets),
+           "total_steps": runs[0].config.algorithm.total_steps if runs else spec.total_steps, "set": list(spec.sets),
            "std": STD_NOTE, "runs": records,
            "by_mode": {m: mode_statistics([r for r in records if r["mode"] == m]) for m in spec.modes}}
     if any("fresh_eval" in r for r in records):

@@ -134,7 +134,7 @@ def plan(spec: StudySpec, out: Path) -> list[PlannedRun]:
             if mode == "fixed":
                 overrides["design"] = spec.design
             if spec.total_steps is not None:
-                overrides["total_steps"] = spec.total_steps
+                overrides["algorithm.total_steps"] = spec.total_steps
             try:
                 config = build_config(spec.case, overrides=overrides)
             except ConfigError as exc:
@@ -210,7 +210,7 @@ def run_state(run: PlannedRun) -> RunState:
                          "choose another --out or remove the directory")
     summary = read_summary(d)
     if summary is not None:
-        want = {"case": run.config.case, "mode": run.mode, "seed": run.seed, "total_steps": run.config.total_steps}
+        want = {"case": run.config.case, "mode": run.mode, "seed": run.seed, "total_steps": run.config.algorithm.total_steps}
         wrong = [f"{k}={summary[k]!r}, expected {v!r}" for k, v in want.items() if summary[k] != v]
         if wrong:
             raise StudyError(f"{d}/summary.json: another run's ({'; '.join(wrong)}); "

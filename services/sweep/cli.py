@@ -138,7 +138,7 @@ def collect(spec: core.SweepSpec, planned, codes: dict, attempts: dict, out: Pat
         p["score"] = core.point_score([r["fresh"] for r in p["runs"]]) if complete else \
             {"n_seeds": 0, "mean": None, "sem": None, "mean_length": None}
     return {"case": spec.case, "grid": list(spec.shape), "seeds": list(spec.seeds), "episodes": spec.episodes,
-            "episode_seed_set": 0, "total_steps": planned[0][1].config.total_steps, "set": list(spec.sets),
+            "episode_seed_set": 0, "total_steps": planned[0][1].config.algorithm.total_steps, "set": list(spec.sets),
             "axes": [{"name": a.name, "unit": a.unit, "values": list(a.values), "swept": a.swept} for a in spec.axes],
             "score": "mean fresh-episode return over seeds; sem: the episodes' standard error with one seed, the "
                      "spread over seeds / sqrt(seeds) with more",
