@@ -12,13 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from coaegis.common.config import replace, to_toml
+from coaegis.common.config import IDENTITY, replace, to_toml, toml_value
 from runs import coaegis
 from coaegis.services.study import aggregate, markdown
 from coaegis.services.study.cli import run_study
-from coaegis.services.study.core import StudyError, StudySpec, parse_modes, plan, run_state, seed_range
+from coaegis.services.study.core import (StudyError, StudySpec, config_differences, parse_modes, plan, run_state,
+                                         seed_range)
 from coaegis.services.study.runner import Job, execute, run_argv
 
+REPO = Path(__file__).resolve().parents[1]
 DESIGN = "k=0.5,c=-0.2"
 SPEC = StudySpec("smd", (0, 1), ("gmm", "fixed"), design=DESIGN, total_steps=4096, sets=("n_env=8",))
 
@@ -70,7 +72,7 @@ def test_plan_is_seed_major_and_resolves_each_config(tmp_path):
     (lambda: plan(StudySpec("smd", (0,), ("fixed",), design="k=5,c=0"), Path("x")), "--design"),
     (lambda: plan(StudySpec("smd", (0,), ("gmm",), sets=("seed=3",)), Path("x")), "--set seed"),
     (lambda: plan(StudySpec("smd", (0,), ("gmm",), sets=("n_envs=8",)), Path("x")), "n_envs"),
-    (lambda: plan(StudySpec("smd", (0,), ("gmm",), total_steps=1000), Path("x")), "total_steps"),
+    (lambda: plan(StudySpec("smd", (0,), ("gmm",), total_steps=1000), Path("x")), "algorithm.total_steps"),
 ])
 def test_bad_input_names_the_field(make, field):
     with pytest.raises(StudyError, match=f"^{field}"):
@@ -151,6 +153,38 @@ def test_a_uniform_run_made_at_another_final_pruned_is_the_same_run_and_a_gmm_on
     make_run_dir(gmm0, checkpoint=True, config=replace(gmm0.config, evaluation={"final_pruned": True}))
     with pytest.raises(StudyError, match="final_pruned=True there, False here"):
         run_state(gmm0)
+
+
+def flat_toml(config) -> str:
+    """`config` as a config.toml in the flat spelling: every group's field at the top, by its flat name."""
+    d = config.to_dict()
+    top = {**{k: d[k] for k in IDENTITY}, **{k: v for t in ("algorithm", "evaluation", "transport") for k, v in d[t].items()}}
+    lines = [f"{k} = {toml_value(v)}" for k, v in top.items() if v is not None]
+    lines += ["", "[case_params]"] + [f"{k} = {toml_value(v)}" for k, v in d["case_params"].items()]
+    lines += ["", "[ppo]"] + [f"{k} = {toml_value(v)}" for k, v in d["ppo"].items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_run_directory_with_a_flat_config_toml_is_matched_field_by_field(tmp_path):
+    """A run directory's config.toml in the flat spelling is the same run as the study's when it
+    says the same, is refused naming the field by its dotted name when it does not, and the
+    outer-loop fields a fixed run does not read may differ in it too."""
+    gmm0, fixed0, _, _ = plan(SPEC, tmp_path)
+    make_run_dir(gmm0, checkpoint=True)
+    (gmm0.run_dir / "config.toml").write_text(flat_toml(gmm0.config))
+    assert "n_freeze = " in (gmm0.run_dir / "config.toml").read_text()
+    assert run_state(gmm0).action == "resume"
+    (gmm0.run_dir / "config.toml").write_text(flat_toml(replace(gmm0.config, algorithm={"n_freeze": 20})))
+    with pytest.raises(StudyError, match=f"algorithm.n_freeze=20 there, {gmm0.config.algorithm.n_freeze} here"):
+        run_state(gmm0)
+    make_run_dir(fixed0, checkpoint=True)
+    (fixed0.run_dir / "config.toml").write_text(flat_toml(replace(fixed0.config, algorithm={"n_freeze": 20})))
+    assert run_state(fixed0).action == "resume"
+    # a committed run directory of an older glider preset: its differences are named field by field
+    (glider,) = plan(StudySpec("glider", (0,), ("gmm",)), tmp_path / "glider")
+    diffs = config_differences(glider, REPO / "studies" / "glider" / "glider-gmm-s0" / "config.toml")
+    assert "algorithm.n_freeze=10 there, 20 here" in diffs and "evaluation.eval_max_batches=1 there, 4 here" in diffs
+    assert not any(d.startswith(("algorithm.total_steps=", "algorithm.n_env=", "seed=", "case=")) for d in diffs)
 
 
 def test_run_state_takes_one_design_spelled_two_ways_as_the_same_and_refuses_another(tmp_path):
