@@ -22,7 +22,7 @@ from coaegis.services.study.runner import Job, execute, run_argv
 
 REPO = Path(__file__).resolve().parents[1]
 DESIGN = "k=0.5,c=-0.2"
-SPEC = StudySpec("smd", (0, 1), ("gmm", "fixed"), design=DESIGN, total_steps=4096, sets=("n_env=8",))
+SPEC = StudySpec("smd", (0, 1), ("gmm", "fixed"), design=DESIGN, total_steps=4096, sets=("algorithm.n_env=8",))
 
 
 def fake_summary(mode: str, seed: int, ret: float, wall: float, design: dict, steps: int = 4096, **extra) -> dict:
