@@ -118,8 +118,8 @@ def cmd_run(argv: list[str]) -> int:
         p.error("the case is required (or --env ENV --design-space SPACE, or --resume RUN_DIR)")
     try:
         overrides = parse_set(env_items + args.set)
-        for option, name in (("seed", "seed"), ("mode", "mode"), ("design", "design"),
-                             ("total_steps", "algorithm.total_steps")):
+        options = {"seed": "seed", "mode": "mode", "design": "design", "total_steps": "algorithm.total_steps"}
+        for option, name in options.items():  # --OPTION -> the field it sets
             if getattr(args, option) is not None:
                 overrides[name] = getattr(args, option)
         config = build_config(args.case, file=args.config, overrides=overrides)

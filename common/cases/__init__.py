@@ -87,7 +87,7 @@ class CaseSpec:
 SETTABLE_TYPES = (bool, int, float, str, tuple[float, float])
 
 
-def settable_params(params) -> dict[str, type]:
+def settable_params(params) -> dict[str, Any]:
     """{field: type} of the fields of a case's parameters (a dataclass instance) that a run may
     override: the bool, int, float, str and (low, high) float-pair ones, and those its class
     names in NAMED_VALUES ({field: {name: value}}), which a run sets by name (type str)."""
