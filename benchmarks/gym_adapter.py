@@ -4,7 +4,7 @@ The same envs, the same actions and the same episode limit, stepped two ways:
   raw      a Python loop over the unwrapped envs calling env.step, resetting at the limit;
   adapter  GymEnvBatch.step over all slots (action scaling, the time limit, auto-reset, the
            observation, reward and flag arrays a rollout worker consumes).
-The overhead is the difference per env step; the goal (issue 19) is <= 20 us.
+The overhead is the difference per env step; the goal is <= 20 us.
 
     python benchmarks/gym_adapter.py [--slots 1,16,64] [--steps 20000] [--repeats 5]
 

@@ -17,7 +17,7 @@ opening the hub (router with the profile, or the open peer), opening one client 
 pushing messages from a worker's session to a learner's through the hub (200 kB, about a
 glider worker's fragment per round, and 1 kB), as throughput.
 
-Targets (issue: secure by default): the closed hub adds at most 1 s to start-up and nothing
+Targets of secure by default: the closed hub adds at most 1 s to start-up and nothing
 measurable per message (the study wall times agree within their spread).
 
 Usage:  python benchmarks/secure_overhead.py [--repeats 3] [--workers 2] [--total-steps N]

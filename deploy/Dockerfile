@@ -37,7 +37,7 @@ RUN pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 COPY pyproject.toml README.md /src/
 COPY common /src/common
 COPY services /src/services
-COPY coaegis /src/coaegis
+COPY src /src/src
 # The glider's numba kernels are compiled here into their on-disk cache, so that no container
 # compiles them at start; numba only uses a cache directory its user can write to, so the
 # cache lives outside the (root-owned) environment and is handed to the service user below.

@@ -17,7 +17,8 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> None:
     """`coaegis analyse CASE ARGS...`: the case's own analysis (CaseSpec.analysis) with ARGS."""
-    from coaegis.common.cases import available_cases, get_case, load_hook
+    from coaegis.common.cases import available_cases, get_case
+    from coaegis.services.case_hooks import analysis_of
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):
@@ -29,16 +30,18 @@ def main(argv: list[str] | None = None) -> None:
         spec = get_case(argv[0])
     except ValueError as exc:
         sys.exit(f"error: {exc}")
-    if spec.analysis is None:
+    analyse = analysis_of(spec)
+    if analyse is None:
         sys.exit(f"error: case {spec.name!r} ({spec.origin}) has no analysis")
-    load_hook(spec.analysis)(argv[1:])
+    analyse(argv[1:])
 
 
-def _analysis_of(name: str) -> str | None:
+def _analysis_of(name: str):
     from coaegis.common.cases import get_case
+    from coaegis.services.case_hooks import analysis_of
 
     try:
-        return get_case(name).analysis
+        return analysis_of(get_case(name))
     except ValueError:
         return None
 

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from coaegis.services.case_hooks import has_analysis, has_report_figures
+
 
 def describe(name: str) -> dict:
     """One case as `coaegis cases` shows it; a plugin that cannot be built gives its error."""
@@ -25,8 +27,8 @@ def describe(name: str) -> dict:
     return {"case": name, "origin": spec.origin, "title": spec.title,
             "design_space": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.lower, space.upper)},
             "episode_steps": spec.episode_steps, "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
-            "named_designs": sorted(spec.named_designs), "analysis": spec.analysis is not None,
-            "report_figures": spec.report_figures is not None}
+            "named_designs": sorted(spec.named_designs), "analysis": has_analysis(spec),
+            "report_figures": has_report_figures(spec)}
 
 
 def main(argv: list[str] | None = None) -> None:

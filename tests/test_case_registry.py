@@ -17,6 +17,7 @@ import pytest
 
 from coaegis.common.cases import available_cases, case_origins, get_case
 from coaegis.common.config import ConfigError, build_config
+from coaegis.services.case_hooks import has_analysis, has_report_figures
 
 PLUGIN = '''
 import dataclasses
@@ -69,7 +70,9 @@ def test_the_built_ins_are_registered_in_code_with_their_presets():
     assert build_config("glider").learner_threads == 2 and build_config("ppf").total_steps == 600_000
     assert get_case("smd").ppo_preset == {"anneal_lr": False} and build_config("smd").ppo.anneal_lr is False
     assert get_case("glider").ppo_preset == {"anneal_lr": False} and get_case("ppf").ppo_preset == {}
-    assert get_case("glider").named_designs["feather"] and get_case("ppf").analysis and not get_case("smd").analysis
+    assert get_case("glider").named_designs["feather"]
+    assert has_analysis(get_case("ppf")) and has_analysis(get_case("glider")) and not has_analysis(get_case("smd"))
+    assert has_report_figures(get_case("glider")) and not has_report_figures(get_case("smd"))
     with pytest.raises(ConfigError, match="unknown case 'nope'"):
         build_config("nope")
 

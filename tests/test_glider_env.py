@@ -240,7 +240,9 @@ _RENDER = """
 import os, sys
 if sys.argv[1] == "mujoco-first":
     import mujoco  # settles on GLFW: no MUJOCO_GL, no display
+before = dict(os.environ)
 import numpy as np, gymnasium as gym, coaegis
+assert dict(os.environ) == before, "importing coaegis changed the environment"
 env = gym.make("coaegis/ThermalGlider-v0", render_mode="rgb_array")
 env.reset(seed=0, options={"design": "feather"})
 try:
@@ -254,15 +256,16 @@ print("OK", os.environ.get("MUJOCO_GL"), float(frame.std()))
 
 @pytest.mark.parametrize("order", ["package-first", "mujoco-first"])
 def test_rgb_array_renders_on_a_headless_machine_with_no_variables_set(order):
-    """As an outside user runs it: no MUJOCO_GL, no display. Imported first, coaegis picks
-    EGL before mujoco loads (Mesa's EGL: CI installs it with chromium's dependencies); imported
-    after mujoco, the env gives the renderer an EGL context itself. A real frame comes back."""
+    """As an outside user runs it: no MUJOCO_GL, no display. Importing coaegis changes no
+    environment variable, whichever of coaegis and mujoco comes first; the env gives its renderer
+    an EGL context itself (Mesa's EGL: CI installs it with chromium's dependencies). A real frame
+    comes back."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY",
                                                               "WAYLAND_DISPLAY")}
     out = subprocess.run([sys.executable, "-c", _RENDER, order], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     words = out.stdout.split()
-    assert words[1] == ("egl" if order == "package-first" else "None")  # only set where mujoco was not loaded
+    assert words[1] == "None"  # MUJOCO_GL is left as the user had it
     assert float(words[-1]) > 5.0  # not a blank image
     check = ("import gymnasium as gym, coaegis\nfrom gymnasium.utils.env_checker import check_env\n"
              "check_env(gym.make('coaegis/ThermalGlider-v0', render_mode='rgb_array').unwrapped)\nprint('checked')")

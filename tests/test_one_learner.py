@@ -1,4 +1,4 @@
-"""A forged learner cannot steer a worker (issue 18, protocol level): a worker follows only the
+"""A forged learner cannot steer a worker (the protocol level): a worker follows only the
 learner incarnation whose liveliness token is up, holds what overtook its learner's token, counts
 and refuses a message of any other incarnation or of a version behind the one it follows, and
 with two learner tokens follows neither and gives up; a learner that sees another learner's token

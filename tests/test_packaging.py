@@ -1,7 +1,9 @@
 """One import name: everything installed lives under `coaegis.`, nothing under two names.
 
-The wheel is built from the checkout and its file list inspected; the package list in
-pyproject.toml is checked against the tree, so a new subpackage cannot be left out of the wheel.
+The wheel is built from the checkout and its file list inspected against the tree, so a new
+subpackage cannot be left out of the wheel. The editable install is one static path entry,
+`src/`, where `coaegis/common` and `coaegis/services` link to the layout's top-level folders:
+static tools read it, and nothing but `coaegis` becomes importable.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import tomllib
+import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -18,11 +20,39 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_the_package_list_is_the_tree():
-    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    tree = {"coaegis"} | {"coaegis." + ".".join(p.parent.relative_to(REPO).parts)
-                          for top in ("common", "services") for p in (REPO / top).rglob("__init__.py")}
-    assert listed == tree
+def sysconfig_purelib() -> str:
+    return sysconfig.get_paths()["purelib"]
+
+
+def test_the_halves_are_links_to_the_top_level_folders():
+    for half in ("common", "services"):
+        link = REPO / "src" / "coaegis" / half
+        assert link.is_symlink() and link.resolve() == (REPO / half).resolve(), link
+
+
+def test_only_coaegis_is_importable_from_the_install():
+    code = ("import importlib, coaegis, coaegis.common, coaegis.services.cli\n"
+            "for name in ('common', 'services', 'tests', 'benchmarks', 'studies', 'coaegis.coaegis',\n"
+            "             'coaegis.studies', 'coaegis.benchmarks', 'coaegis.tests'):\n"
+            "    try:\n"
+            "        importlib.import_module(name)\n"
+            "        print('importable', name)\n"
+            "    except ImportError:\n"
+            "        pass\n"
+            "print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], cwd="/", capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["ok"]
+
+
+def test_the_install_declares_one_static_path_and_no_import_hook():
+    site = Path(sysconfig_purelib())
+    pth = [p for p in site.glob("*.pth") if "coaegis" in p.name]
+    if not any(p.name.startswith("__editable__") for p in pth):
+        pytest.skip("coaegis is not installed in editable mode here")
+    entries = [line.strip() for p in pth for line in p.read_text().splitlines() if line.strip()]
+    assert entries == [str((REPO / "src").resolve())]  # a path, not an `import` line
+    assert not list(site.glob("__editable__*coaegis*finder.py"))
 
 
 @pytest.mark.timeout(240)
@@ -37,6 +67,9 @@ def test_the_wheel_holds_coaegis_only_with_its_data_files(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith((".dist-info", ".data"))}
     assert tops == {"coaegis"}  # no top-level `common` or `services` to collide with other projects
+    tree = {"coaegis/" + str(p.relative_to(REPO)) for top in ("common", "services")
+            for p in (REPO / top).rglob("*.py") if "__pycache__" not in p.parts}
+    assert tree <= set(names), sorted(tree - set(names))[:5]
     for needed in ("coaegis/__init__.py", "coaegis/common/cases/glider/kernel.py", "coaegis/services/cli.py",
                    "coaegis/services/router/secure_profile.json5", "coaegis/services/monitor/static/index.html"):
         assert needed in names, needed

@@ -53,9 +53,11 @@ class CaseSpec:
     ppo_preset: Mapping[str, Any] = field(default_factory=dict)
     """PPOConfig fields the preset changes from PPOConfig's defaults (CleanRL's values)."""
     analysis: str | None = None
-    """"module:function(argv)" that `coaegis analyse CASE ARGS...` runs with ARGS."""
+    """A plugin case's "module:function(argv)" that `coaegis analyse CASE ARGS...` runs with ARGS
+    (the built-in cases' analyses are services: coaegis.services.case_hooks)."""
     report_figures: str | None = None
-    """"module:function(report, run)" adding the case's own figures of one run to `coaegis report`."""
+    """A plugin case's "module:function(report, run)" adding its own figures of one run to
+    `coaegis report` (the built-in cases': coaegis.services.case_hooks)."""
     origin: str = "built-in"
     """Where the case comes from: built-in, or the plugin distribution and its version."""
 
@@ -148,10 +150,9 @@ def _smd(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
         make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), params=params,
         preset=_PAPER_TABLE["smd"],
-        # A constant learning rate: annealed to zero, the design co-design finally keeps gets a
-        # third of a fixed run's learning-rate-weighted updates, and over five seeds the constant
-        # rate is what made gmm beat uniform sampling with near-optimal designs; on the
-        # pitch-plunge-flap it did not help (docs/results.md), so ppf anneals.
+        # A constant learning rate: annealed to zero, the design co-design keeps at the end gets a
+        # third of a fixed run's learning-rate-weighted updates. Measured over five seeds in
+        # docs/studies/smd.md; on the pitch-plunge-flap it does not help, so ppf anneals.
         ppo_preset=dict(anneal_lr=False),
     )
 
@@ -167,7 +168,6 @@ def _ppf(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
         make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), params=params,
         preset=_PAPER_TABLE["ppf"],
-        analysis="coaegis.services.analysis_cli:analyse_ppf", report_figures="coaegis.services.report.cli:ppf_figures",
     )
 
 
@@ -183,28 +183,22 @@ def _glider(episode_steps: int, overrides: Mapping | None) -> CaseSpec:
         obs_dim=batch.obs_dim, act_dim=batch.act_dim, episode_steps=params.episode_steps,
         make_batch=lambda n, seeds: batch(n, seeds=list(seeds), params=params), named_designs=glider.NAMED_DESIGNS,
         params=params,
-        # Not the paper's: the 65 536-step PPO update takes 1.8 s on one thread and 1.2 s on
-        # two while the two workers wait (docs/results.md). And the outer loop's schedule: the
-        # paper's first prune (1.31 M steps) comes before the policy flies any design (the fixed
-        # runs' return leaves its floor at 1.6-1.8 M), so it judges noise. A warm start of
-        # 1.31 M steps and a prune every 5 outer iterations put the prunes at 1.97-3.93 M,
-        # adaptive evaluations separate the pruned from the kept, and a constant learning rate
-        # gives the survivor's last 2.07 M steps full-size updates. Together, on seeds 0-2,
-        # they made co-design beat Feather and random sampling; on seeds 3 and 4 the first prune
-        # still came before the policy flew, and co-design lost (docs/cases.md, docs/results.md).
-        # The final choice: the final policy picks among each survivor's mean and 16 designs drawn
-        # from it (gmm), or among the 16 LHS designs (uniform), on 32 missions each, not 8: two
-        # designs' returns on one mission differ by about 1,700, so 8 missions separate only
-        # candidates about 1,200 apart. It gained in both modes, post hoc over seven seeds and in-run.
-        # The pruned components' means join that choice (gmm): a prune is decided on up to 32 missions
-        # a component under the policy of its moment and never revisited, and the final policy
-        # still flies some dropped designs best. In-run over seven seeds it changed no choice for
-        # the worse and rescued the one seed whose survivor had walked off the good region.
+        # Where the preset leaves the paper's table, and why (measured in docs/studies/glider.md):
+        # - learner_threads=2: the 65,536-step PPO update takes 1.8 s on one thread, 1.2 s on two,
+        #   while the workers wait for it.
+        # - n_freeze=20, n_prune=5: the paper's first prune (1.31 M steps) comes before the policy
+        #   flies any design (fixed runs leave their return floor at 1.6-1.8 M), so it would judge
+        #   noise; this schedule puts the prunes at 1.97-3.93 M.
+        # - eval_max_batches=4: adaptive evaluations, so a prune separates what it drops from what
+        #   it keeps.
+        # - anneal_lr=False: the survivor's last 2.07 M steps get full-size updates.
+        # - final_candidates=16, final_episodes=32: two designs' returns on one mission differ by
+        #   about 1,700, so 8 missions separate only candidates about 1,200 apart.
+        # - final_pruned: a prune is decided under the policy of its moment and never revisited;
+        #   the final choice lets the final policy fly the dropped components' means too.
         preset={**_PAPER_TABLE["glider"], "learner_threads": 2, "n_freeze": 20, "n_prune": 5, "eval_max_batches": 4,
                 "final_candidates": 16, "final_episodes": 32, "final_pruned": True},
         ppo_preset=dict(anneal_lr=False),
-        analysis="coaegis.services.analysis_cli:analyse_glider_command",
-        report_figures="coaegis.services.report.cli:glider_figures",
     )
 
 

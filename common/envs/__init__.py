@@ -4,9 +4,6 @@ the registry that declares one (coaegis.common.cases.register_case's `gym_env`).
 from gymnasium.envs.registration import register, registry
 
 from coaegis.common.cases import gym_envs
-from coaegis.common.envs.headless_gl import choose_backend
-
-choose_backend()  # before anything imports mujoco: an offscreen OpenGL platform on a headless machine
 
 _IDS = {case: env_id for case, (env_id, _) in gym_envs().items()}
 SMD_ENV_ID = _IDS["smd"]

@@ -91,7 +91,7 @@ class ThermalGliderEnv(SingleSlotEnv):
         import mujoco
 
         if self._renderer is None:
-            offscreen_context()  # mujoco imported before common.envs on a headless machine
+            offscreen_context()  # a headless machine: EGL or OSMesa instead of GLFW
             try:
                 self._renderer = mujoco.Renderer(self.sim.model, height=self._size[0], width=self._size[1])
             except Exception as exc:  # no OpenGL context: EGL/OSMesa missing or MUJOCO_GL unset

@@ -1,16 +1,13 @@
 """An OpenGL backend for MuJoCo's offscreen renderer on a machine without a display.
 
-MuJoCo picks its OpenGL platform from MUJOCO_GL once, when `mujoco` is imported, and defaults to
-GLFW, which needs a display. So that `gym.make(..., render_mode="rgb_array")` renders on a
-headless machine with no environment variables set:
-
-- `choose_backend()` (called when `coaegis.common.envs` is imported): if MUJOCO_GL is unset, there is no
-  display and `mujoco` is not imported yet, set MUJOCO_GL (and PyOpenGL's platform) to EGL, or to
-  OSMesa if only that library is installed;
-- `offscreen_context()` (called by an env before its first renderer): if `mujoco` was imported
-  first and settled on GLFW without a display, hand its renderer an EGL or OSMesa context class
-  instead. It must run before anything tries GLFW: after a failed GLFW start, MuJoCo cannot
-  switch platforms within the process.
+MuJoCo picks its OpenGL platform from MUJOCO_GL when its renderer module loads, and defaults
+to GLFW, which needs a display. So that `gym.make(..., render_mode="rgb_array")` renders on a
+headless machine with no environment variables set, `offscreen_context()` runs where an env makes
+its first renderer: if MuJoCo settled on GLFW in a process without a display, it hands the
+renderer an EGL or OSMesa context class instead (EGL if its library is installed, else OSMesa).
+It must run before anything tries GLFW: after a failed GLFW start, MuJoCo cannot switch
+platforms within the process. Importing coaegis sets no environment variable; only making a
+renderer this way sets PyOpenGL's platform, which the EGL and OSMesa contexts need.
 
 A user's own MUJOCO_GL is never overridden; with neither library installed, nothing changes and
 the env's renderer raises its error saying what to install.
@@ -37,21 +34,10 @@ def _available() -> str | None:
     return None
 
 
-def choose_backend() -> str | None:
-    """Set MUJOCO_GL for a headless process before mujoco is imported; returns what was set."""
-    if "MUJOCO_GL" in os.environ or _has_display() or "mujoco" in sys.modules:
-        return None
-    backend = _available()
-    if backend is not None:
-        os.environ["MUJOCO_GL"] = backend
-        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
-    return backend
-
-
 def offscreen_context() -> str | None:
     """Give MuJoCo's renderer an EGL or OSMesa context class when it settled on GLFW in a process
-    without a display (mujoco imported before common.envs, MUJOCO_GL unset); returns the backend
-    chosen, or None when nothing needed or could be done."""
+    without a display (MUJOCO_GL unset); returns the backend chosen, or None when nothing needed
+    or could be done."""
     if "MUJOCO_GL" in os.environ or _has_display() or "OpenGL" in sys.modules:
         return None  # the user's choice, a display, or a PyOpenGL platform already fixed
     from mujoco.rendering.classic import gl_context

@@ -139,9 +139,10 @@ class Report:
                      f"over the fresh scores of fixed-design policies from `coaegis sweep` ({sweep_dir.name}).")
 
     def case_figures(self) -> None:
-        """Each run's own case figures, as its case declares them (CaseSpec.report_figures: a
-        function(report, run) that calls report.add and may append to report.notes)."""
-        from coaegis.common.cases import describe_case, load_hook
+        """Each run's own case figures (coaegis.services.case_hooks: a function(report, run) that
+        calls report.add and may append to report.notes)."""
+        from coaegis.common.cases import describe_case
+        from coaegis.services.case_hooks import report_figures_of
 
         for run in self.runs:
             try:
@@ -149,8 +150,9 @@ class Report:
             except ValueError as exc:
                 self.notes.append(f"{run.run_id}: no case figures ({exc})")
                 continue
-            if spec.report_figures:
-                load_hook(spec.report_figures)(self, run)
+            figures = report_figures_of(spec)
+            if figures is not None:
+                figures(self, run)
 
     def glider_maps(self, maps: dict, path: Path) -> None:
         """Each glider run's component means over the outer iterations, and its best design, over
@@ -256,16 +258,6 @@ class Report:
         if self.notes:
             lines += ["", "## Notes", ""] + [f"- {n}" for n in self.notes]
         return "\n".join(lines) + "\n"
-
-
-def ppf_figures(report: Report, run: RunData) -> None:
-    """The pitch-plunge-flap's figures of a run (its CaseSpec.report_figures)."""
-    report.ppf(run)
-
-
-def glider_figures(report: Report, run: RunData) -> None:
-    """The glider's figures of a run (its CaseSpec.report_figures)."""
-    report.glider(run)
 
 
 def main(argv: list[str] | None = None) -> None:

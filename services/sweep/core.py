@@ -207,7 +207,7 @@ def landscape(points: list[dict]) -> dict:
 
 
 def near_optimal(sweep_landscape: dict, score: float, sem: float) -> bool:
-    """The co-design issue's rule: a design is near-optimal when its fixed-mode retraining's fresh
+    """The study's rule: a design is near-optimal when its fixed-mode retraining's fresh
     score is at or above the sweep's 75th percentile minus one standard error (of that score)."""
     if sweep_landscape.get("p75") is None:
         raise ValueError("the sweep has no scored point")
