@@ -9,7 +9,7 @@ option it was trained with). Prints a markdown table: the fresh score of each de
 s.e., and their paired difference (same missions) with its s.e. and the ratio of the two.
 
 A proxy of one seed: it ranks designs by what one policy learned to fly. Shorter than the
-preset's 6 M steps it measures nothing (docs/results.md, the coarse sweep: at 1 M steps no
+preset's 6 M steps it measures nothing (docs/studies/glider.md, the coarse sweep: at 1 M steps no
 point has learned to fly, and designs that crash at once score best); 14 runs of 6 M steps
 take about 3 h on an idle 2-core machine, so `--only` splits them over sessions. Resumable: a
 finished (option, design) run is not run again, and its evaluation is cached beside it.

@@ -3,7 +3,7 @@ clipping (the algorithm itself reads top to bottom in common/ppo.py).
 
 For nets this small the optimiser's cost is per-tensor overhead, not arithmetic: Adam on one
 flat tensor is a few kernels, against ~10 for each of the 13 parameter tensors, and computes the
-same floats (it is elementwise). docs/results.md has the measurements.
+same floats (it is elementwise). docs/studies/performance.md has the measurements.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 A worker rebuilds it from each weights message (`policy_from_state`) and calls it once per
 environment step. numpy's per-operation overhead is a few times smaller than torch's at the
-batch sizes a worker sees (docs/results.md, "Where the time goes"), and a worker that never
+batch sizes a worker sees (docs/studies/performance.md, "Where the time goes"), and a worker that never
 imports torch starts faster and holds less memory.
 
 Same float32 formulas as ActorCritic; the outputs agree with it to float32 rounding (numpy's

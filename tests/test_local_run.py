@@ -101,7 +101,7 @@ def test_a_final_choice_of_12548_episodes_flown_block_by_block_completes(tmp_pat
     workers answer in blocks of 128, under a 2 s round_timeout_s: every block reaches the
     optimiser, which waits block by block (tests/test_waits.py), and every candidate is scored.
     (The smd simulator flies a worker's whole share within the 2 s too, so this does not show
-    the timeout; the glider's evaluations do, docs/results.md.)"""
+    the timeout; the glider's evaluations do, docs/studies/glider.md.)"""
     run_dir = tmp_path / "long-eval"
     summary = run_short(run_dir, extra=("--set", "round_timeout_s=2", "--set", "final_candidates=48",
                                         "--set", "final_episodes=256"))
