@@ -126,8 +126,30 @@ def _slot_ids(obj: dict, field: str, n: int | None = None) -> np.ndarray:
     return ids
 
 
+def _arrays(values: dict, dtype: str) -> dict:
+    """A map of names to arrays, each as `dtype`."""
+    return {k: np.asarray(v, dtype) for k, v in values.items()}
+
+
 # --- message kinds -------------------------------------------------------------------------
-# Each decoder takes the raw map and returns a plain dict with numpy arrays in place.
+# Each kind has a constructor, named for it, that its producers call, and beside it the decoder
+# that takes the raw map and returns a plain dict with numpy arrays in place. A constructor only
+# arranges its fields (arrays as the wire's dtypes, the sizes the decoder checks them against
+# taken from the arrays); `encode` still checks them. Its key order is the order on the wire
+# (msgpack keeps a map's order), so it stays fixed.
+
+def weights(*, version: int, incarnation: str, tensors: dict, action_std, action_log_std, obs_mean, obs_var,
+            case: dict) -> dict:
+    """A policy version for the workers.
+
+    version: PPO updates done; incarnation: the learner process (new on every start);
+    tensors: parameter name -> float32 array, as the learner's state_dict; action_std and
+    action_log_std: float32 (1, act_dim), the std positive; obs_mean and obs_var: float64
+    (obs_dim,), the observation normaliser's raw-observation statistics; case: CaseSpec.identity()."""
+    return {"version": version, "incarnation": incarnation, "tensors": _arrays(tensors, "float32"),
+            "action_std": np.asarray(action_std, np.float32), "action_log_std": np.asarray(action_log_std, np.float32),
+            "obs_mean": np.asarray(obs_mean, np.float64), "obs_var": np.asarray(obs_var, np.float64), "case": case}
+
 
 def _decode_weights(m: dict) -> dict:
     tensors_in = _map(m, "tensors")
@@ -178,6 +200,18 @@ def _case_identity(m: dict) -> dict:
     return out
 
 
+def round(*, version: int, incarnation: str, revision: int, n_steps: int, assignment: dict, waiting_for: list,
+          missing, allocation: dict) -> dict:
+    """A round of rollouts: every slot steps n_steps steps with policy `version`.
+
+    revision: 0, then one more each time lost workers' slots are reassigned; assignment: worker
+    id -> int32 slot ids (each slot to one worker); waiting_for: the workers that still owe a
+    fragment; missing: int32 slot ids not yet in the batch; allocation: an `allocation` message."""
+    return {"version": version, "incarnation": incarnation, "revision": revision, "n_steps": n_steps,
+            "assignment": _arrays(assignment, "int32"), "waiting_for": waiting_for,
+            "missing": np.asarray(missing, np.int32), "allocation": allocation}
+
+
 def _decode_round(m: dict) -> dict:
     allocation = _decode_allocation(_map(m, "allocation"))
     assignment = {}
@@ -209,6 +243,17 @@ def _decode_round(m: dict) -> dict:
     }
 
 
+def allocation(*, epoch: int, valid_from_version: int, designs, components) -> dict:
+    """The designs of an allocation epoch, from policy version valid_from_version on.
+
+    designs: float64 (n_env, design_dim), one per slot in the case's units (not normalised);
+    components: int32 (n_env,), the mixture component each was drawn from (-1: none). n_env is
+    the designs' row count."""
+    designs = np.asarray(designs, np.float64)
+    return {"epoch": epoch, "valid_from_version": valid_from_version, "n_env": len(designs), "designs": designs,
+            "components": np.asarray(components, np.int32)}
+
+
 def _decode_allocation(m: dict) -> dict:
     n = _int(m, "n_env", 1, 1_000_000)
     designs = unpack_array(m.get("designs"), "designs", "float64", (n, None))
@@ -219,6 +264,42 @@ def _decode_allocation(m: dict) -> dict:
         "designs": designs,
         "components": unpack_array(m.get("components"), "components", "int32", (n,)),
     }
+
+
+def fragment(*, worker: str, incarnation: str, version: int, epoch: int, slots, designs, last_values,
+             obs, actions, logprobs, rewards, terminations, truncations, values, bootstrap_values,
+             episode_slots, episode_indices, episode_returns, episode_lengths,
+             sim_s: float, policy_s: float, timeline: dict) -> dict:
+    """A worker's T steps of n slots under policy `version` (common.rollout.RolloutBatch).
+
+    slots: int32 (n,), ascending; designs: float32 (n, design_dim), normalised to [-1, 1];
+    last_values: float32 (n,). Time-major, (T, n, ...): obs float32 (.., obs_dim) raw, actions
+    float32 (.., act_dim) unclipped, logprobs float32, rewards float64, terminations and
+    truncations bool, values and bootstrap_values float32. The episodes that ended and are
+    reported, one entry each: episode_slots int32, episode_indices int64 (per slot),
+    episode_returns float64, episode_lengths int32 (steps). sim_s and policy_s: seconds in the
+    simulator and the policy; timeline: seconds per worker phase since the previous fragment.
+    The sizes n_steps, n_slots, obs_dim, act_dim and design_dim are read off the arrays."""
+    given = {"obs": obs, "designs": designs, "actions": actions, "logprobs": logprobs, "rewards": rewards,
+             "terminations": terminations, "truncations": truncations, "values": values,
+             "bootstrap_values": bootstrap_values, "last_values": last_values}
+    arrays = {a.name: np.asarray(given[a.name], a.dtype) for a in ROLLOUT_ARRAYS}
+    T, n, obs_dim = arrays["obs"].shape
+    return {
+        **{a.name: arrays[a.name] for a in ROLLOUT_ARRAYS if a.per_step},
+        "worker": worker, "incarnation": incarnation, "version": version, "epoch": epoch,
+        "n_steps": T, "n_slots": n, "obs_dim": obs_dim, "act_dim": arrays["actions"].shape[2],
+        "design_dim": arrays["designs"].shape[1], "slots": np.asarray(slots, np.int32),
+        "designs": arrays["designs"], "last_values": arrays["last_values"],
+        **_episodes(episode_slots, episode_indices, episode_returns, episode_lengths),
+        "sim_s": sim_s, "policy_s": policy_s, "timeline": timeline,
+    }
+
+
+def _episodes(slots, indices, returns, lengths) -> dict:
+    """Complete episodes as the parallel arrays `_episode_arrays` reads."""
+    return {"episode_slots": np.asarray(slots, np.int32), "episode_indices": np.asarray(indices, np.int64),
+            "episode_returns": np.asarray(returns, np.float64), "episode_lengths": np.asarray(lengths, np.int32)}
 
 
 def _decode_fragment(m: dict) -> dict:
@@ -284,6 +365,15 @@ def _episode_arrays(m: dict) -> dict:
     return out
 
 
+def episode(*, worker: str, slot: int, index: int, epoch: int, version: int, component: int, design,
+            return_: float, length: int) -> dict:
+    """One complete episode, for monitors. slot and index: the slot and its episode count;
+    component: the mixture component of its design (-1: none); design: float64 (design_dim,) in
+    the case's units; return_ (the field `return`): its undiscounted return; length: its steps."""
+    return {"worker": worker, "slot": slot, "index": index, "epoch": epoch, "version": version,
+            "component": component, "design": np.asarray(design, np.float64), "return": return_, "length": length}
+
+
 def _decode_episode(m: dict) -> dict:
     return {
         "worker": _str(m, "worker"),
@@ -296,6 +386,16 @@ def _decode_episode(m: dict) -> dict:
         "return": _float(m, "return"),
         "length": _int(m, "length", 1),
     }
+
+
+def eval_request(*, request: int, version: int, incarnation: str, designs, seeds, assignment: dict) -> dict:
+    """An evaluation: one deterministic episode of policy `version` per item.
+
+    request: its number; designs: float64 (n_items, design_dim) in the case's units; seeds:
+    uint64 (n_items,), one episode seed each; assignment: worker id -> int32 item indices."""
+    designs = np.asarray(designs, np.float64)
+    return {"request": request, "version": version, "incarnation": incarnation, "n_items": len(designs),
+            "designs": designs, "seeds": np.asarray(seeds, np.uint64), "assignment": _arrays(assignment, "int32")}
 
 
 def _decode_eval_request(m: dict) -> dict:
@@ -319,6 +419,14 @@ def _decode_eval_request(m: dict) -> dict:
     }
 
 
+def eval_result(*, request: int, worker: str, items, returns, lengths) -> dict:
+    """Results of some items of evaluation `request`: items int32 (n_items,), their episodes'
+    returns float64 and lengths int32 (steps, at least 1)."""
+    items = np.asarray(items, np.int32)
+    return {"request": request, "worker": worker, "n_items": len(items), "items": items,
+            "returns": np.asarray(returns, np.float64), "lengths": np.asarray(lengths, np.int32)}
+
+
 def _decode_eval_result(m: dict) -> dict:
     k = _int(m, "n_items", 0, 1_000_000)
     return {
@@ -335,6 +443,18 @@ def _positive(lengths: np.ndarray, field: str) -> np.ndarray:
     if lengths.size and lengths.min() < 1:
         raise MessageError("out_of_range", f"{field}: an episode shorter than one step")
     return lengths
+
+
+def allocation_request(*, version: int, step: int, incarnation: str, epoch: int, episode_slots, episode_indices,
+                       episode_returns, episode_lengths) -> dict:
+    """The learner asks for the allocation of policy `version` (at environment step `step`),
+    carrying the complete episodes of allocation epoch `epoch` so far as parallel arrays:
+    slots int32, per-slot indices int64, returns float64, lengths int32 (steps)."""
+    return {"version": version, "step": step, "incarnation": incarnation, "epoch": epoch,
+            **_episodes(episode_slots, episode_indices, episode_returns, episode_lengths)}
+
+
+finish_request = allocation_request  # the same fields: the final report's question
 
 
 def _decode_allocation_request(m: dict) -> dict:
@@ -355,6 +475,21 @@ def _design_map(obj: dict, field: str) -> dict:
         if not math.isfinite(v):
             raise MessageError("non_finite", f"{field}: {k[:40]} = {v}")
     return design
+
+
+def final_report(*, components: list, best_design: dict, best_eval_return: float, eval_steps: int,
+                 candidates: list | None = None, pruned_candidates: list | None = None,
+                 choice: dict | None = None) -> dict:
+    """The end of a run: the live components (maps with their evaluated returns), the best
+    design as {parameter: value} and its evaluation return, and the evaluation episodes' steps.
+    Given only when the run has them: candidates, the designs drawn for the final choice, and
+    pruned_candidates, the pruned components' means, each {component, design, eval_return};
+    choice, the design fixed after the last prune (final_phase = "choose")."""
+    report = {"components": components, "best_design": best_design, "best_eval_return": best_eval_return,
+              "eval_steps": eval_steps}
+    optional = {"candidates": candidates, "pruned_candidates": pruned_candidates, "choice": choice}
+    report.update({k: v for k, v in optional.items() if v is not None})
+    return report
 
 
 def _decode_final_report(m: dict) -> dict:
@@ -422,6 +557,12 @@ def _decode_distribution(m: dict) -> dict:
     }
 
 
+def metrics(*, step: int, version: int, values: dict) -> dict:
+    """The learner's statistics of the update that reached environment step `step`: name ->
+    number (NaN: no value this round)."""
+    return {"step": step, "version": version, "values": values}
+
+
 def _decode_metrics(m: dict) -> dict:
     """A metric may be NaN, meaning no value this round (a round without a finished episode has
     no mean return); an infinite one is a fault and is rejected."""
@@ -434,8 +575,19 @@ def _decode_metrics(m: dict) -> dict:
     return {"step": _int(m, "step"), "version": _int(m, "version"), "values": dict(values)}
 
 
+def control(*, command: str, reason: str) -> dict:
+    """A command to every service of the run ("stop"), with why (its first 2000 characters)."""
+    return {"command": command, "reason": reason[:2000]}
+
+
 def _decode_control(m: dict) -> dict:
     return {"command": _str(m, "command", {"stop"}), "reason": _str(m, "reason", max_len=2000)}
+
+
+def crash(*, worker: str, signature: str, traceback: str) -> dict:
+    """A worker's crash report: the error's signature (its first 2000 characters) and the
+    traceback (its last 20000, where the error is)."""
+    return {"worker": worker, "signature": signature[:2000], "traceback": traceback[-20000:]}
 
 
 def _decode_crash(m: dict) -> dict:
@@ -461,6 +613,24 @@ DECODERS: dict[str, Callable[[dict], dict]] = {
     "control": _decode_control,
     "crash": _decode_crash,
 }
+
+
+CONSTRUCTORS: dict[str, Callable[..., dict]] = {
+    "weights": weights,
+    "round": round,
+    "allocation": allocation,
+    "fragment": fragment,
+    "episode": episode,
+    "eval_request": eval_request,
+    "eval_result": eval_result,
+    "allocation_request": allocation_request,
+    "finish_request": finish_request,
+    "final_report": final_report,
+    "metrics": metrics,
+    "control": control,
+    "crash": crash,
+}
+"""Every kind but the distribution state, which the design optimiser's records make."""
 
 
 def _to_wire(value: Any) -> Any:

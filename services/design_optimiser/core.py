@@ -22,6 +22,7 @@ from collections import deque
 import numpy as np
 import torch
 
+from coaegis.common import messages
 from coaegis.common.cases import EVAL_STREAM, CaseSpec, slot_seed
 from coaegis.common.config import RunConfig
 from coaegis.common.mixture import GaussianMixture
@@ -196,8 +197,8 @@ class OptimiserCore:
         self.epoch += 1
         self.unclipped = unclipped
         self.version = version
-        self.allocation = {"epoch": self.epoch, "valid_from_version": version, "n_env": n,
-                           "designs": designs.astype(np.float64), "components": components}
+        self.allocation = messages.allocation(epoch=self.epoch, valid_from_version=version,
+                                              designs=designs.astype(np.float64), components=components)
         self.observed = []
         return self.allocation
 
@@ -266,9 +267,8 @@ class OptimiserCore:
         # the j-th episode of every group meets the same seed (common random numbers)
         seeds = np.concatenate([self._eval_seeds(len(g[2])) for g in groups])
         self.eval_count += 1
-        request = {"request": self.eval_count, "version": self.version, "incarnation": self.incarnation,
-                   "n_items": len(designs),
-                   "designs": designs, "seeds": seeds, "assignment": assign_slots(workers, len(designs))}
+        request = messages.eval_request(request=self.eval_count, version=self.version, incarnation=self.incarnation,
+                                        designs=designs, seeds=seeds, assignment=assign_slots(workers, len(designs)))
         self.evaluation = {"request": request, "groups": groups, "kind": kind,  # prune, choice or final
                            "returns": np.full(len(designs), np.nan), "lengths": np.zeros(len(designs), np.int64),
                            "done": np.zeros(len(designs), bool)}
@@ -459,14 +459,11 @@ class OptimiserCore:
                                "cov": np.zeros((self.space.dim, self.space.dim)).tolist(),
                                "eval_return": r, "mean_eval_return": r})
         best_design, best_return = max(candidates, key=lambda c: c[1])
-        self.final_report = {"components": components, "best_design": best_design, "best_eval_return": best_return,
-                             "eval_steps": self.eval_steps}
-        if self.mode == "gmm" and self.config.final_candidates and self.choice is None:
-            self.final_report["candidates"] = drawn
-        if self.mode == "gmm" and self.config.final_pruned:
-            self.final_report["pruned_candidates"] = pruned
-        if self.choice is not None:
-            self.final_report["choice"] = self.choice
+        self.final_report = messages.final_report(
+            components=components, best_design=best_design, best_eval_return=best_return, eval_steps=self.eval_steps,
+            candidates=drawn if self.mode == "gmm" and self.config.final_candidates and self.choice is None else None,
+            pruned_candidates=pruned if self.mode == "gmm" and self.config.final_pruned else None,
+            choice=self.choice)
         self.evaluation, self.evaluating, self.finished = None, False, True
         return self.final_report
 

@@ -182,8 +182,10 @@ class OptimiserService:
                 raise ServiceError(f"rollout worker(s) {lost} lost during evaluation")
             # re-put for the workers that still owe results only: the others would send theirs again
             owing = {w: request["assignment"][w] for w in missing}
-            self.bus.put_bytes(self.bus.keys.eval_request,
-                               messages.encode("eval_request", dict(request, assignment=owing)))
+            again = messages.eval_request(request=request["request"], version=request["version"],
+                                          incarnation=request["incarnation"], designs=request["designs"],
+                                          seeds=request["seeds"], assignment=owing)
+            self.bus.put_bytes(self.bus.keys.eval_request, messages.encode("eval_request", again))
 
         pump_until(self.bus, self.handle, lambda: self.core.evaluation_complete, self.config.round_timeout_s,
                    "evaluation results", self.stop, on_idle=check_lost, idle_every=5.0,

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coaegis.common import messages
 from coaegis.common.atomic_io import atomic_torch_save
 from coaegis.common.cases import CaseSpec
 from coaegis.common.config import RunConfig
@@ -64,10 +65,9 @@ class LearnerCore:
     def weights_message(self) -> dict:
         """The current policy version: weights and observation-normaliser statistics."""
         state = self.ppo.policy_state()
-        return {"version": self.version, "incarnation": self.incarnation,
-                "tensors": {k: v.astype(np.float32) for k, v in state["tensors"].items()},
-                "action_std": state["action_std"], "action_log_std": state["action_log_std"],
-                "obs_mean": state["obs_mean"], "obs_var": state["obs_var"], "case": self.case.identity()}
+        return messages.weights(version=self.version, incarnation=self.incarnation, tensors=state["tensors"],
+                                action_std=state["action_std"], action_log_std=state["action_log_std"],
+                                obs_mean=state["obs_mean"], obs_var=state["obs_var"], case=self.case.identity())
 
     def episodes_message(self) -> dict:
         """Complete episodes of the current allocation epoch, for the optimiser's update."""
@@ -87,16 +87,15 @@ class LearnerCore:
             self.epoch_episodes = {f: [] for f in _EPISODE_FIELDS}
             self.episodes_epoch = allocation["epoch"]
         self.assignment = rebalance(self.assignment, workers, self.config.n_env)
-        self.plan = {
-            "version": self.version, "incarnation": self.incarnation, "revision": 0,
-            "n_steps": self.config.round_steps(self.version),
-            "assignment": dict(self.assignment),
-            "waiting_for": sorted(self.assignment),
-            "missing": np.arange(self.config.n_env, dtype=np.int32),
-            "allocation": {"epoch": allocation["epoch"], "valid_from_version": allocation["valid_from_version"],
-                           "n_env": allocation["n_env"], "designs": allocation["designs"],
-                           "components": allocation["components"]},
-        }
+        self.plan = messages.round(
+            version=self.version, incarnation=self.incarnation, revision=0,
+            n_steps=self.config.round_steps(self.version),
+            assignment=dict(self.assignment),
+            waiting_for=sorted(self.assignment),
+            missing=np.arange(self.config.n_env, dtype=np.int32),
+            allocation=messages.allocation(epoch=allocation["epoch"], valid_from_version=allocation["valid_from_version"],
+                                           designs=allocation["designs"], components=allocation["components"]),
+        )
         self.ever_assigned = {w: set(s.tolist()) for w, s in self.assignment.items()}
         self.pieces, self.done = [], np.zeros(self.config.n_env, bool)
         return self.plan

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from coaegis.common import messages
 from coaegis.common.cases import CaseSpec
 from coaegis.common.config import RunConfig
 
@@ -77,19 +78,7 @@ class SyntheticWorker:
         # Step t of the round ends an episode of slot i when its clock reaches L.
         ends = ((clock[None, :] + np.arange(1, T + 1)[:, None]) % L) == 0  # (T, n)
         actions = self.rng.standard_normal((T, n, act_dim), dtype=np.float32)
-        fragment = {
-            "worker": self.worker_id, "incarnation": self.incarnation, "version": self.version,
-            "epoch": alloc["epoch"], "n_steps": T, "n_slots": n, "obs_dim": obs_dim, "act_dim": act_dim,
-            "design_dim": self.space.dim, "slots": slots, "designs": designs_norm,
-            "obs": self.rng.standard_normal((T, n, obs_dim), dtype=np.float32),
-            "actions": actions,
-            # log-density of the actions under the standard normal a fresh policy starts near
-            "logprobs": (-0.5 * np.sum(actions * actions, axis=2) - act_dim * _LOG_SQRT_2PI).astype(np.float32),
-            "rewards": np.broadcast_to(per_step, (T, n)).copy(),
-            "terminations": ends, "truncations": np.zeros((T, n), bool),
-            "values": np.zeros((T, n), np.float32), "bootstrap_values": np.zeros((T, n), np.float32),
-            "last_values": np.zeros(n, np.float32), "sim_s": 0.0, "policy_s": 0.0, "timeline": {},
-        }
+        obs = self.rng.standard_normal((T, n, obs_dim), dtype=np.float32)
         ep_t, ep_i = np.nonzero(ends)
         order = np.lexsort((ep_t, ep_i))  # by slot, then time: each slot's counter in order
         ep_slots, ep_indices, ep_returns, ep_lengths = [], [], [], []
@@ -101,11 +90,15 @@ class SyntheticWorker:
             ep_returns.append(float(per_step[i] * L)), ep_lengths.append(L)
         for i, slot in enumerate(slots.tolist()):
             self.slot_clock[slot] = int((clock[i] + T) % L)
-        fragment.update({
-            "episode_slots": np.array(ep_slots, np.int32), "episode_indices": np.array(ep_indices, np.int64),
-            "episode_returns": np.array(ep_returns, np.float64), "episode_lengths": np.array(ep_lengths, np.int32),
-        })
-        return fragment
+        return messages.fragment(
+            worker=self.worker_id, incarnation=self.incarnation, version=self.version, epoch=alloc["epoch"],
+            slots=slots, designs=designs_norm, last_values=np.zeros(n, np.float32), obs=obs, actions=actions,
+            # log-density of the actions under the standard normal a fresh policy starts near
+            logprobs=(-0.5 * np.sum(actions * actions, axis=2) - act_dim * _LOG_SQRT_2PI).astype(np.float32),
+            rewards=np.broadcast_to(per_step, (T, n)).copy(), terminations=ends, truncations=np.zeros((T, n), bool),
+            values=np.zeros((T, n), np.float32), bootstrap_values=np.zeros((T, n), np.float32),
+            episode_slots=ep_slots, episode_indices=ep_indices, episode_returns=ep_returns, episode_lengths=ep_lengths,
+            sim_s=0.0, policy_s=0.0, timeline={})
 
     def handle_eval(self, request: dict) -> dict | None:
         """This worker's share of an evaluation request, answered with the synthetic return."""
@@ -115,7 +108,7 @@ class SyntheticWorker:
         if items is None or len(items) == 0:
             return None
         designs_norm = self.space.normalise(request["designs"][items])
-        self.eval_answer = {"request": request["request"], "worker": self.worker_id, "n_items": len(items),
-                            "items": np.asarray(items, np.int32), "returns": synthetic_return(designs_norm),
-                            "lengths": np.full(len(items), self.episode_steps, np.int32)}
+        self.eval_answer = messages.eval_result(request=request["request"], worker=self.worker_id, items=items,
+                                                returns=synthetic_return(designs_norm),
+                                                lengths=np.full(len(items), self.episode_steps, np.int32))
         return self.eval_answer

@@ -13,6 +13,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from coaegis.common import messages
 from coaegis.services.monitor.core import MonitorState
 
 
@@ -47,7 +48,7 @@ def read_metrics(run_dir: Path) -> list[dict]:
                 values = {k: float(v) for k, v in row.items() if k and v not in (None, "")}
             except (TypeError, ValueError):
                 continue  # a partial last row
-            out.append({"step": step, "version": i + 1, "values": values})
+            out.append(messages.metrics(step=step, version=i + 1, values=values))
     return out
 
 

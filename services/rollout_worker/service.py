@@ -18,6 +18,7 @@ import traceback
 
 import numpy as np
 
+from coaegis.common import messages
 from coaegis.common.config import ConfigError, RunConfig, build_config
 from coaegis.services.bus import Bus, Event
 from coaegis.services.keys import check_chunk
@@ -250,8 +251,8 @@ def main(argv: list[str] | None = None) -> None:
         except Exception as exc:
             # Tell the learner what took us down (it stops the run when the same error recurs on a
             # replacement: a deterministic bug), then crash as any service does, traceback in the log.
-            report = {"worker": worker_id, "signature": crash_signature(exc)[:2000],
-                      "traceback": "".join(traceback.format_exception(exc))[-20000:]}
+            report = messages.crash(worker=worker_id, signature=crash_signature(exc),
+                                    traceback="".join(traceback.format_exception(exc)))
             bus.put(bus.keys.crash(worker_id), "crash", report)
             time.sleep(CRASH_REPORT_S)  # let the report leave before the session closes
             raise
