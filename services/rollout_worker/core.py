@@ -12,6 +12,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from coaegis.common import messages
 from coaegis.common.cases import ENV_STREAM, NOISE_STREAM, CaseSpec, identity_differences, slot_seed
 from coaegis.common.config import RunConfig
 from coaegis.common.numpy_policy import Policy, policy_from_state
@@ -169,7 +170,6 @@ class WorkerCore:
             with self.clock.timing("design"):
                 self._regroup(np.array(todo, np.int32), alloc, version, steps_left, first_piece=not done)
             output = self._rollout(version, alloc["epoch"], msg["n_steps"], np.array(todo, np.int32), steps_left)
-            output[0]["timeline"] = self.clock.take(rest="wait")
             self.outputs[(version, tuple(todo))] = output
             done.update(todo)
         return [o for k, o in sorted(self.outputs.items())
@@ -208,7 +208,7 @@ class WorkerCore:
         designs_norm = np.concatenate([g.designs_norm[g.active] for g in groups])
         sizes = {"T": T, "n": n, "obs_dim": obs_dim, "act_dim": act_dim, "design_dim": self.space.dim}
         buf = {a.name: np.zeros(a.resolve(sizes), a.dtype) for a in ROLLOUT_ARRAYS if a.per_step}
-        ep_slots, ep_indices, ep_returns, ep_lengths, episodes = [], [], [], [], []
+        episodes = []  # the episode messages; the fragment's episode arrays are read off them
         bounds = np.cumsum([0] + [int(g.active.sum()) for g in groups])
         policy_s = sim_s = 0.0
         clock = time.perf_counter
@@ -237,12 +237,10 @@ class WorkerCore:
                     slot = int(g.slots[i])
                     index = self.episode_index.get(slot, 0)
                     self.episode_index[slot] = index + 1
-                    ep_slots.append(slot), ep_indices.append(index)
-                    ep_returns.append(float(g.episode_return[i])), ep_lengths.append(int(g.episode_length[i]))
-                    episodes.append({"worker": self.worker_id, "slot": slot, "index": index, "epoch": epoch,
-                                     "version": version, "component": int(g.components[i]),
-                                     "design": g.designs[i].astype(np.float64), "return": float(g.episode_return[i]),
-                                     "length": int(g.episode_length[i])})
+                    episodes.append(messages.episode(
+                        worker=self.worker_id, slot=slot, index=index, epoch=epoch, version=version,
+                        component=int(g.components[i]), design=g.designs[i].astype(np.float64),
+                        return_=float(g.episode_return[i]), length=int(g.episode_length[i])))
                 g.episode_return[ended] = 0.0
                 g.episode_length[ended] = 0
                 g.reported[ended] = steps_left - (t + 1) >= self.case.episode_steps
@@ -258,15 +256,13 @@ class WorkerCore:
         self._account_rollout(groups, clock() - started, sim_s, policy_s)
         # Ship the slots in ascending order.
         perm = np.argsort(order, kind="stable")
-        fragment = {name: a[:, perm] for name, a in buf.items()}
-        fragment.update({
-            "worker": self.worker_id, "incarnation": self.incarnation, "version": version, "epoch": epoch,
-            "n_steps": T, "n_slots": n, "obs_dim": obs_dim, "act_dim": act_dim, "design_dim": self.space.dim,
-            "slots": order[perm].astype(np.int32), "designs": designs_norm[perm], "last_values": last_values[perm],
-            "episode_slots": np.array(ep_slots, np.int32), "episode_indices": np.array(ep_indices, np.int64),
-            "episode_returns": np.array(ep_returns, np.float64), "episode_lengths": np.array(ep_lengths, np.int32),
-            "sim_s": sim_s, "policy_s": policy_s,
-        })
+        fragment = messages.fragment(
+            worker=self.worker_id, incarnation=self.incarnation, version=version, epoch=epoch,
+            slots=order[perm].astype(np.int32), designs=designs_norm[perm], last_values=last_values[perm],
+            **{name: a[:, perm] for name, a in buf.items()},
+            episode_slots=[e["slot"] for e in episodes], episode_indices=[e["index"] for e in episodes],
+            episode_returns=[e["return"] for e in episodes], episode_lengths=[e["length"] for e in episodes],
+            sim_s=sim_s, policy_s=policy_s, timeline=self.clock.take(rest="wait"))
         return fragment, episodes
 
     def _account_rollout(self, groups: list[SlotGroup], wall_s: float, sim_s: float, policy_s: float) -> None:
@@ -322,8 +318,8 @@ class WorkerCore:
                 returns, lengths = evaluate_designs(self.case, self.policy, request["designs"][chunk],
                                                     request["seeds"][chunk], rows=chunk - block * n, n_rows=n,
                                                     sims=self.sims)
-            results.append({"request": request["request"], "worker": self.worker_id, "n_items": len(chunk),
-                            "items": chunk.astype(np.int32), "returns": returns, "lengths": lengths})
+            results.append(messages.eval_result(request=request["request"], worker=self.worker_id,
+                                                items=chunk.astype(np.int32), returns=returns, lengths=lengths))
             yield results[-1]
         self.eval_cache = {request["request"]: results}
 
