@@ -278,20 +278,15 @@ class WorkerCore:
         self.clock.add("policy", policy_s)
         self.clock.add("rollout", max(0.0, wall_s - sim_s - policy_s))
 
-    # Network passes are padded to all n_env slots, each at its global index: the batch then has
-    # the same shape on every worker, so a slot's floats do not depend on how many workers share
-    # the run (a matrix product's rounding can depend on its row count).
-    def _pad(self, slots: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        full = np.zeros((self.config.n_env, *rows.shape[1:]), rows.dtype)
-        full[slots] = rows
-        return full
-
+    # Network passes are padded to all n_env slots, each at its global index (see _pad).
     def _act(self, slots, obs, designs_norm, noise):
-        a, lp, v = self.policy.act(self._pad(slots, obs), self._pad(slots, designs_norm), self._pad(slots, noise))
+        n = self.config.n_env
+        a, lp, v = self.policy.act(_pad(slots, obs, n), _pad(slots, designs_norm, n), _pad(slots, noise, n))
         return a[slots], lp[slots], v[slots]
 
     def _value(self, slots, obs, designs_norm):
-        return self.policy.value(self._pad(slots, obs), self._pad(slots, designs_norm))[slots]
+        n = self.config.n_env
+        return self.policy.value(_pad(slots, obs, n), _pad(slots, designs_norm, n))[slots]
 
     # --- evaluation ------------------------------------------------------------------------
     def handle_eval(self, request: dict) -> Iterator[dict]:
@@ -324,6 +319,15 @@ class WorkerCore:
         self.eval_cache = {request["request"]: results}
 
 
+def _pad(rows: np.ndarray, x: np.ndarray, n_rows: int) -> np.ndarray:
+    """x's rows placed at `rows` of an n_rows batch of zeros. A network pass sees the same batch
+    shape whatever share of it is ours, so a row's floats do not depend on how many workers share
+    the run or how big a request is (a matrix product's rounding can depend on its row count)."""
+    full = np.zeros((n_rows, *x.shape[1:]), x.dtype)
+    full[rows] = x
+    return full
+
+
 EVAL_BLOCK_MIN = 128  # items: in smaller blocks the per-step overhead of the network pass and the simulator dominates
 
 
@@ -336,16 +340,11 @@ def eval_block(n_env: int) -> int:
 def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds: np.ndarray,
                      rows: np.ndarray | None = None, n_rows: int | None = None, sims: SimPool | None = None):
     """One deterministic episode per (design, seed); returns (returns, lengths). With `rows`, the
-    network sees a batch of `n_rows` with these designs at those rows (see WorkerCore._pad).
+    network sees a batch of `n_rows` with these designs at those rows (see _pad).
     With `sims`, the simulator comes from (and goes back to) that pool."""
     k = len(designs)
     rows = np.arange(k) if rows is None else rows
     n_rows = k if n_rows is None else n_rows
-
-    def pad(x):
-        full = np.zeros((n_rows, *x.shape[1:]), x.dtype)
-        full[rows] = x
-        return full
 
     sim = sims.take(k, [int(s) for s in seeds]) if sims is not None else case.make_batch(k, [int(s) for s in seeds])
     idx = np.arange(k)
@@ -355,7 +354,7 @@ def evaluate_designs(case: CaseSpec, policy: Policy, designs: np.ndarray, seeds:
     returns, lengths = np.zeros(k), np.zeros(k, np.int32)
     running = np.ones(k, bool)
     for _ in range(case.episode_steps):
-        actions = policy.act(pad(obs), pad(designs_norm), None)[0][rows]
+        actions = policy.act(_pad(rows, obs, n_rows), _pad(rows, designs_norm, n_rows), None)[0][rows]
         obs, rewards, terminated, truncated, _ = sim.step(np.clip(actions, -1.0, 1.0))
         returns += np.where(running, rewards, 0.0)
         lengths += running
