@@ -3,6 +3,9 @@
 Every message is a msgpack map ``{"schema": <kind>, "v": SCHEMA_VERSION, ...fields}``.
 Arrays travel as ``{"dtype": str, "shape": [..], "data": bytes}`` (C order, little endian).
 
+A kind's constructor, named for it (`fragment(...)`, `round(...)`, ...; CONSTRUCTORS), builds
+its fields from keyword arguments, next to the decoder that checks them; the distribution state
+is the one kind its producer (the design optimiser's records) builds itself.
 `encode(kind, fields)` checks what we send; `decode(kind, payload)` checks what we receive:
 types, array dtypes and shapes (against each other and against the declared sizes), value
 ranges and finiteness. Anything wrong raises `MessageError` whose `reason` is a short,
@@ -200,6 +203,7 @@ def _case_identity(m: dict) -> dict:
     return out
 
 
+# `round` names the kind; within this module it hides the builtin, which nothing here uses.
 def round(*, version: int, incarnation: str, revision: int, n_steps: int, assignment: dict, waiting_for: list,
           missing, allocation: dict) -> dict:
     """A round of rollouts: every slot steps n_steps steps with policy `version`.
