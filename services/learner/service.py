@@ -2,8 +2,8 @@
 
 Per round v: put weights v -> query the optimiser for the allocation in force at v (the
 optimiser may update, evaluate and prune first) -> put the round plan -> gather one fragment
-per assigned worker -> PPO update -> v+1. Weights and round are re-sent while a round
-waits, so a message lost to a subscription still being set up costs seconds, not the run.
+per assigned worker -> PPO update -> v+1. Weights and round are re-sent every RESEND_S while
+a round waits, so a message lost to a subscription still being set up costs seconds, not the run.
 At the end it asks the optimiser for the final report, writes summary.json and tells every
 service to stop.
 """
@@ -32,7 +32,33 @@ from coaegis.services.runtime import (
 
 log = logging.getLogger("coaegis.learner")
 STOP_GRACE_S = 2.0  # the longest the learner waits for its peers to leave after the stop
-JOIN_WEIGHTS_S = 2.0  # while no worker (or too few) is live, how often the weights go out for joiners
+RESEND_S = 2.0
+"""How often the learner puts its weights (and, while a round waits, the round) again. It bounds
+what one lost message costs: a joiner, which declares its token only once it has weights, waits
+at most this long for them, and so does a worker that missed a round or the round's weights, while
+the round and every other worker wait on it. One value serves both waits, because in both a peer
+idles until the repeat, and a repeat costs next to nothing: the bytes are encoded already, a
+worker drops weights of a version it holds, a round's repeat names only the workers and slots
+still missing, and a worker ignores a repeat that reached it before its answer went out. (A
+repeat put while an answer is still in flight is answered again, and the copy is rejected and
+counted as a duplicate; that window is one fragment's transit, so it is rare.)"""
+
+
+class ResendTimer:
+    """Says when a waiting message is due to be put again: `period_s` after the last reset(), or
+    at once when made with `due_now`. Monotonic clock, so a change of the wall clock does not
+    hold a repeat back or bring one forward."""
+
+    def __init__(self, period_s: float, due_now: bool = False, clock=time.monotonic):
+        self.period_s, self.clock = period_s, clock
+        self.next_at = clock() if due_now else clock() + period_s
+
+    def due(self) -> bool:
+        return self.clock() >= self.next_at
+
+    def reset(self) -> None:
+        """The message went out: the next repeat is due one period from now."""
+        self.next_at = self.clock() + self.period_s
 
 
 class LearnerService:
@@ -49,7 +75,7 @@ class LearnerService:
         elif resume:
             log.info("--resume: no checkpoint yet, starting from the beginning")
         self.start_step = self.core.step
-        self.weights_payload = self.round_payload = b""
+        self.weights_payload = b""  # the current version's weights, encoded once and put again while waiting
         self.min_workers, self.startup_timeout = min_workers, startup_timeout
         self.workers: set[str] = set()
         self.optimiser_alive = False
@@ -156,136 +182,148 @@ class LearnerService:
         if revised is not None:
             log.warning("round %d revision %d: slots reassigned to %s", revised["version"], revised["revision"],
                         {w: len(s) for w, s in revised["assignment"].items()})
-            self.round_payload = messages.encode("round", revised)
-            self.bus.put_bytes(self.bus.keys.round, self.round_payload)
-
-    def wait_for_round(self) -> None:
-        """Until every slot's fragment is in. Re-sends weights and round while waiting; with no
-        live worker it waits (saying so every 10 s) up to peer_wait_s for one to join."""
-        cfg, keys = self.config, self.bus.keys
-        wait = Wait(f"round {self.core.version}", lambda: cfg.round_timeout_s if self.workers else cfg.peer_wait_s,
-                    self.stop, fail=lambda limit: f"round {self.core.version}: no progress for {limit:.0f} s "
-                                                  f"(waiting for {self.core.missing_workers()}, {len(self.workers)} live)",
-                    note=lambda: None if self.workers else
-                    f"no live rollout worker; waiting for one to join (round {self.core.version})")
-        last_done = -1
-        resend_at = time.monotonic() + 5.0
-        while not self.core.round_complete:
-            done = int(self.core.done.sum())
-            if done != last_done:
-                last_done = done
-                wait.progressed()
-            wait.check()
-            if time.monotonic() >= resend_at:
-                self.bus.put_bytes(keys.weights, self.weights_payload)
-                self.round_payload = messages.encode("round", self.core.round_message())
-                self.bus.put_bytes(keys.round, self.round_payload)
-                resend_at = time.monotonic() + 5.0
-            event = self.next_event(timeout=0.05)
-            if event is not None:
-                self.handle(event)
+            self.bus.put(self.bus.keys.round, "round", revised)
 
     # --- the run ---------------------------------------------------------------------------
     def run(self) -> dict:
-        keys, cfg = self.bus.keys, self.config
-        # Workers join (declare their tokens) once they have weights whose case is theirs, so the
-        # first weights go out while we wait for them, every JOIN_WEIGHTS_S.
+        """The run from where this incarnation starts (the beginning, or the checkpoint __init__
+        resumed from) to its end; returns what it wrote to summary.json."""
+        self.wait_for_peers()
+        self.open_records()
+        try:
+            while not self.core.finished:
+                self.play_round()
+            return self.finish()
+        finally:
+            self.recorder.close()
+            self.timeline.close()
+
+    def wait_for_peers(self) -> None:
+        """Returns once the design optimiser and min_workers rollout workers are live, or raises
+        ServiceError after startup_timeout. Workers join (declare their tokens) once they have
+        weights whose case is theirs, so the weights of the version we start at go out
+        meanwhile, every RESEND_S."""
         self.weights_payload = messages.encode("weights", self.core.weights_message())
-        resend_at = 0.0
+        timer = ResendTimer(RESEND_S, due_now=True)
 
         def on_idle() -> None:
-            nonlocal resend_at
             self.check_rivals()
-            if time.monotonic() >= resend_at:
-                self.bus.put_bytes(keys.weights, self.weights_payload)
-                resend_at = time.monotonic() + JOIN_WEIGHTS_S
+            self.resend_if_due(timer)
 
         pump_until(self.bus, self.handle, lambda: self.optimiser_alive and len(self.workers) >= self.min_workers,
                    self.startup_timeout, f"the design optimiser and {self.min_workers} rollout worker(s)", self.stop,
                    on_idle=on_idle, idle_every=0.5)
+        cfg = self.config
         log.info("starting at step %d: %d worker(s) live, %d rounds of %d x %d steps", self.core.step,
                  len(self.workers), cfg.num_rounds, cfg.n_step, cfg.n_env)
+
+    def open_records(self) -> None:
+        """metrics.csv, timeline.csv and the TensorBoard events are open for appending (a resumed
+        run drops the rows after its checkpoint, which it writes again), and the run's clocks
+        start: the wall time and bus wait of summary.json, and the per-round phase clock."""
         resume_step = self.core.step if self.resumed else None
-        recorder = RunRecorder(self.run_dir, resume_step=resume_step)
-        timeline = TimelineRecorder(self.run_dir, resume_step=resume_step)
-        clock = PhaseClock(LEARNER_PHASES)
-        started = time.monotonic()
-        wait_s = 0.0
-        last_checkpoint = self.core.version
-        try:
-            while not self.core.finished:
-                t0 = time.monotonic()
-                with clock.timing("publish"):
-                    self.weights_payload = messages.encode("weights", self.core.weights_message())
-                    self.bus.put_bytes(keys.weights, self.weights_payload)
-                with clock.timing("alloc_wait"):
-                    allocation = self.request("allocation", keys.rpc_allocation, "allocation")
-                t_alloc = time.monotonic()
-                with clock.timing("publish"):
-                    # Checkpoint only where the optimiser has one too: the start of an outer iteration.
-                    at_epoch_start = allocation["valid_from_version"] == self.core.version
-                    if at_epoch_start and self.core.version - last_checkpoint >= cfg.checkpoint_every:
-                        self.core.checkpoint(self.checkpoint_path)
-                        last_checkpoint = self.core.version
-                while not self.workers:
-                    self.wait_for_worker()
-                with clock.timing("publish"):
-                    plan = self.core.plan_round(sorted(self.workers), allocation)
-                    self.round_payload = messages.encode("round", plan)
-                    self.bus.put_bytes(keys.round, self.round_payload)
-                t_round, self.ingest_s = time.monotonic(), 0.0
-                with clock.timing("collect_wait"):
-                    self.wait_for_round()
-                clock.add("ingest", self.ingest_s)
-                t1 = time.monotonic()
-                wait_s += t1 - t0
-                with clock.timing("update"):
-                    stats = self.core.update()
-                stats["update_s"] = time.monotonic() - t1
-                # This round's bus time, split: the optimiser's answer (its update, evaluation and
-                # pruning included) and gathering every slot's fragment after the round went out.
-                stats["alloc_s"] = t_alloc - t0
-                stats["collect_s"] = t1 - t_round
-                stats["ingest_s"] = self.ingest_s
-                stats["bus_wait_s"] = wait_s
-                stats["workers"] = float(len(self.workers))
-                with clock.timing("publish"):
-                    recorder.record(self.core.step, stats)
-                    self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
-                                                           "values": {k: float(v) for k, v in stats.items()}},
-                                 droppable=True)
-                timeline.record(self.core.step, self.core.version, clock.take(), self.core.round_timelines)
-            # The final policy, for reports and evaluation (a resume from it goes straight to the end).
-            self.core.checkpoint(self.checkpoint_path)
+        self.recorder = RunRecorder(self.run_dir, resume_step=resume_step)
+        self.timeline = TimelineRecorder(self.run_dir, resume_step=resume_step)
+        self.clock = PhaseClock(LEARNER_PHASES)
+        self.started = time.monotonic()
+        self.bus_wait_s = 0.0  # summed over rounds: from the weights going out to the last fragment in
+        self.last_checkpoint = self.core.version
+
+    def play_round(self) -> None:
+        """One round v: weights v out, the optimiser's allocation for v, a checkpoint if v starts
+        an outer iteration, the round plan to the live workers (after waiting for one, if none
+        is), every slot's fragment in, the PPO update to v+1, and its metrics and timeline rows."""
+        t0 = time.monotonic()
+        allocation = self.allocate()
+        t_alloc = time.monotonic()
+        with self.clock.timing("publish"):
+            self.checkpoint_at_epoch_start(allocation)
+        self.put_round(allocation)
+        t_round, self.ingest_s = time.monotonic(), 0.0
+        with self.clock.timing("collect_wait"):
+            self.wait_for_round()
+        self.clock.add("ingest", self.ingest_s)
+        t1 = time.monotonic()
+        self.bus_wait_s += t1 - t0
+        with self.clock.timing("update"):
+            stats = self.core.update()
+        # This round's bus time, split: the optimiser's answer (its update, evaluation and
+        # pruning included) and gathering every slot's fragment after the round went out.
+        stats.update(update_s=time.monotonic() - t1, alloc_s=t_alloc - t0, collect_s=t1 - t_round,
+                     ingest_s=self.ingest_s, bus_wait_s=self.bus_wait_s, workers=float(len(self.workers)))
+        self.record_round(stats)
+
+    def allocate(self) -> dict:
+        """Puts the weights of the current version and returns the optimiser's allocation for it."""
+        with self.clock.timing("publish"):
             self.weights_payload = messages.encode("weights", self.core.weights_message())
-            self.bus.put_bytes(keys.weights, self.weights_payload)
-            report = self.request("finish", keys.rpc_finish, "final_report")
-            wall = time.monotonic() - started
-            summary = {
-                "run": keys.run, "case": cfg.case, "mode": cfg.mode, "seed": cfg.seed,
-                "total_steps": self.core.step, "policy_updates": self.core.version,
-                "wall_time_s": wall, "steps_per_s": (self.core.step - self.start_step) / wall,
-                "bus_wait_s": wait_s, "workers": len(self.workers), "resumed": self.resumed,
-                "final_mean_return_100": float(sum(self.core.recent_returns) / max(len(self.core.recent_returns), 1)),
-                "final_components": report["components"], "best_design": report["best_design"],
-                "best_eval_return": report["best_eval_return"],
-                # final_candidates: the designs drawn for the final choice, each with its evaluation return
-                **({"final_candidates": report["candidates"]} if "candidates" in report else {}),
-                # final_pruned: every pruned component's mean, flown in the final choice with its return
-                **({"final_pruned_candidates": report["pruned_candidates"]} if "pruned_candidates" in report else {}),
-                # final_phase = "choose": the design chosen after the last prune, and its candidates
-                **({"final_phase_choice": report["choice"]} if "choice" in report else {}),
-                # the design optimiser's evaluation episodes, as a share of the training steps
-                "eval_steps": report["eval_steps"], "eval_share": report["eval_steps"] / max(self.core.step, 1),
-                "rejected_messages": self.bus.rejection_counts(),
-            }
-            atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-            self.bus.put(keys.control, "control", {"command": "stop", "reason": "run finished"})
-            self.wait_for_peers_to_leave(STOP_GRACE_S)
-            return summary
-        finally:
-            recorder.close()
-            timeline.close()
+            self.bus.put_bytes(self.bus.keys.weights, self.weights_payload)
+        with self.clock.timing("alloc_wait"):
+            return self.request("allocation", self.bus.keys.rpc_allocation, "allocation")
+
+    def checkpoint_at_epoch_start(self, allocation: dict) -> None:
+        """Checkpoints, at most every checkpoint_every versions, and only where the optimiser has
+        one too: at the start of an outer iteration."""
+        at_epoch_start = allocation["valid_from_version"] == self.core.version
+        if at_epoch_start and self.core.version - self.last_checkpoint >= self.config.checkpoint_every:
+            self.core.checkpoint(self.checkpoint_path)
+            self.last_checkpoint = self.core.version
+
+    def put_round(self, allocation: dict) -> None:
+        """Waits for a live rollout worker if there is none, then plans the round over the live
+        workers and puts it."""
+        self.wait_for_worker()
+        with self.clock.timing("publish"):
+            self.bus.put(self.bus.keys.round, "round", self.core.plan_round(sorted(self.workers), allocation))
+
+    def record_round(self, stats: dict) -> None:
+        """The round's metrics row (and TensorBoard scalars, and a droppable metrics message for
+        monitors) and its timeline rows are written."""
+        keys = self.bus.keys
+        with self.clock.timing("publish"):
+            self.recorder.record(self.core.step, stats)
+            self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
+                                                   "values": {k: float(v) for k, v in stats.items()}},
+                         droppable=True)
+        self.timeline.record(self.core.step, self.core.version, self.clock.take(), self.core.round_timelines)
+
+    def finish(self) -> dict:
+        """After the last round: the final policy is checkpointed (for reports and evaluation; a
+        resume from it comes straight here) and put, the optimiser's final report is in,
+        summary.json is written, and every service has been told to stop and given up to
+        STOP_GRACE_S to leave. Returns the summary."""
+        keys = self.bus.keys
+        self.core.checkpoint(self.checkpoint_path)
+        self.weights_payload = messages.encode("weights", self.core.weights_message())
+        self.bus.put_bytes(keys.weights, self.weights_payload)
+        report = self.request("finish", keys.rpc_finish, "final_report")
+        summary = self.summary(report, wall=time.monotonic() - self.started)
+        atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+        self.bus.put(keys.control, "control", {"command": "stop", "reason": "run finished"})
+        self.wait_for_peers_to_leave(STOP_GRACE_S)
+        return summary
+
+    def summary(self, report: dict, wall: float) -> dict:
+        """summary.json: the run's totals and the optimiser's final report."""
+        cfg = self.config
+        return {
+            "run": self.bus.keys.run, "case": cfg.case, "mode": cfg.mode, "seed": cfg.seed,
+            "total_steps": self.core.step, "policy_updates": self.core.version,
+            "wall_time_s": wall, "steps_per_s": (self.core.step - self.start_step) / wall,
+            "bus_wait_s": self.bus_wait_s, "workers": len(self.workers), "resumed": self.resumed,
+            "final_mean_return_100": float(sum(self.core.recent_returns) / max(len(self.core.recent_returns), 1)),
+            "final_components": report["components"], "best_design": report["best_design"],
+            "best_eval_return": report["best_eval_return"],
+            # final_candidates: the designs drawn for the final choice, each with its evaluation return
+            **({"final_candidates": report["candidates"]} if "candidates" in report else {}),
+            # final_pruned: every pruned component's mean, flown in the final choice with its return
+            **({"final_pruned_candidates": report["pruned_candidates"]} if "pruned_candidates" in report else {}),
+            # final_phase = "choose": the design chosen after the last prune, and its candidates
+            **({"final_phase_choice": report["choice"]} if "choice" in report else {}),
+            # the design optimiser's evaluation episodes, as a share of the training steps
+            "eval_steps": report["eval_steps"], "eval_share": report["eval_steps"] / max(self.core.step, 1),
+            "rejected_messages": self.bus.rejection_counts(),
+        }
 
     def wait_for_peers_to_leave(self, grace_s: float) -> None:
         """After the stop: until every worker's and the optimiser's liveliness token is gone
@@ -301,17 +339,53 @@ class LearnerService:
             elif event.kind == "optimiser":
                 self.optimiser_alive = False
 
+    # --- waits -----------------------------------------------------------------------------
+    def resend_if_due(self, timer: ResendTimer, with_round: bool = False) -> None:
+        """Once `timer` is due: the current weights go out again (and, with_round, the round in
+        progress as it stands, naming only what is still missing), and the timer restarts."""
+        if not timer.due():
+            return
+        self.bus.put_bytes(self.bus.keys.weights, self.weights_payload)
+        if with_round:
+            self.bus.put(self.bus.keys.round, "round", self.core.round_message())
+        timer.reset()
+
     def wait_for_worker(self) -> None:
+        """Returns once a rollout worker is live (at once if one is), or raises ServiceError after
+        peer_wait_s; meanwhile the weights go out every RESEND_S, since a worker joins once it
+        has them."""
         wait = Wait("a rollout worker", self.config.peer_wait_s, self.stop,
                     fail=lambda limit: f"no rollout worker joined within {limit:.0f} s",
                     note=lambda: "no live rollout worker; waiting for one to join")
-        resend_at = 0.0
+        timer = ResendTimer(RESEND_S, due_now=True)
         while not self.workers:
             wait.check()
-            if time.monotonic() >= resend_at:  # a worker joins once it has weights (see run)
-                self.bus.put_bytes(self.bus.keys.weights, self.weights_payload)
-                resend_at = time.monotonic() + JOIN_WEIGHTS_S
+            self.resend_if_due(timer)
             event = self.next_event(timeout=0.1)
+            if event is not None:
+                self.handle(event)
+
+    def wait_for_round(self) -> None:
+        """Returns once every slot's fragment is in. The round just went out, so weights and round
+        go out again every RESEND_S after it while it waits; with no live worker it waits (saying
+        so every 10 s) up to peer_wait_s for one to join, else up to round_timeout_s without a new
+        fragment, then raises ServiceError."""
+        cfg = self.config
+        wait = Wait(f"round {self.core.version}", lambda: cfg.round_timeout_s if self.workers else cfg.peer_wait_s,
+                    self.stop, fail=lambda limit: f"round {self.core.version}: no progress for {limit:.0f} s "
+                                                  f"(waiting for {self.core.missing_workers()}, {len(self.workers)} live)",
+                    note=lambda: None if self.workers else
+                    f"no live rollout worker; waiting for one to join (round {self.core.version})")
+        last_done = -1
+        timer = ResendTimer(RESEND_S)
+        while not self.core.round_complete:
+            done = int(self.core.done.sum())
+            if done != last_done:
+                last_done = done
+                wait.progressed()
+            wait.check()
+            self.resend_if_due(timer, with_round=True)
+            event = self.next_event(timeout=0.05)
             if event is not None:
                 self.handle(event)
 
