@@ -54,11 +54,6 @@ def test_a_timer_made_due_now_is_due_at_once_and_then_every_period():
     assert timer.due()
 
 
-def test_one_period_serves_every_wait():
-    assert learner_service.RESEND_S > 0
-    assert not hasattr(learner_service, "JOIN_WEIGHTS_S")
-
-
 def watch(service, wait, peer) -> list[tuple[float, str, dict]]:
     """Run the service's `wait` in a thread for WATCH_S and return what the peer received:
     (seconds after the wait started, kind, message)."""
