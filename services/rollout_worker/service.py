@@ -30,7 +30,7 @@ from coaegis.services.runtime import (
 log = logging.getLogger("coaegis.worker")
 LEARNER_GRACE_S = 3.0
 CRASH_REPORT_S = 0.3
-LEARNER_CASE_WAIT_S = 10.0  # the learner re-sends its weights every 5 s while a round waits
+LEARNER_CASE_WAIT_S = 10.0  # the learner re-sends its weights every 2 s while it waits (its RESEND_S)
 LEARNER_KINDS = ("weights", "round", "eval_request")  # messages that speak for a learner incarnation
 
 
@@ -79,7 +79,7 @@ class WorkerService:
     def is_echo(self, msg: dict, received: float) -> bool:
         """A repeat of the round we last answered that arrived before our answer went out: the
         learner put it before it could have our fragments, so it is no sign they were lost (it
-        re-puts a waiting round every 5 s, and one glider round takes longer). Answering it would
+        re-puts a waiting round every 2 s, and one glider round takes longer). Answering it would
         only send them twice; if they were lost, the next repeat comes after and is answered."""
         last = self.answered
         return last is not None and last[:3] == (msg["incarnation"], msg["version"], msg["revision"]) \
