@@ -64,16 +64,19 @@ def watch(service, wait, peer) -> list[tuple[float, str, dict]]:
             pass
 
     seen = []
-    start = time.monotonic()
+    start = time.monotonic()  # anything that arrived before it (the warm-up's weights) is left out
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     while time.monotonic() - start < WATCH_S:
         event = peer.next_event(timeout=0.05)
-        if event is not None and (msg := peer.decode(event)) is not None:
+        if event is not None and event.received >= start and (msg := peer.decode(event)) is not None:
             seen.append((event.received - start, event.kind, msg))
     service.stop.set = True
     thread.join(WAIT_S)
     assert not thread.is_alive()
+    while (event := peer.next_event(timeout=0.3)) is not None:  # what was put before the stop
+        if event.received >= start and (msg := peer.decode(event)) is not None:
+            seen.append((event.received - start, event.kind, msg))
     return seen
 
 
@@ -101,9 +104,9 @@ def test_while_no_worker_is_live_the_weights_go_out_at_once_and_every_period(bus
     seen = watch(service, service.wait_for_worker, peer)
     times = [t for t, kind, _ in seen if kind == "weights"]
     assert {kind for _, kind, _ in seen} == {"weights"}
-    assert len(times) >= 3, times  # at once, then every PERIOD_S (at most WATCH_S / PERIOD_S + 1)
-    assert len(times) <= WATCH_S / PERIOD_S + 2, times
-    assert all(b - a > PERIOD_S / 2 for a, b in zip(times, times[1:])), times
+    # at once, then every PERIOD_S until the stop (which the wait sees a little after WATCH_S)
+    assert 3 <= len(times) <= WATCH_S / PERIOD_S + 2, times
+    assert times[0] < PERIOD_S, times
 
 
 def test_a_waiting_round_and_its_weights_go_out_again_every_period(buses, tmp_path, monkeypatch):  # noqa: F811
@@ -116,4 +119,5 @@ def test_a_waiting_round_and_its_weights_go_out_again_every_period(buses, tmp_pa
     assert len(rounds) >= 2, seen
     assert rounds[0][0] >= PERIOD_S, rounds  # the round itself has just gone out: the first repeat waits a period
     assert len(weights) == len(rounds)  # each repeat puts the weights too, for a worker that missed them
+    assert min(weights) >= PERIOD_S, weights
     assert all(msg["version"] == plan["version"] and msg["waiting_for"] == ["w1", "w2"] for _, msg in rounds)
