@@ -91,7 +91,7 @@ def learner_and_peer(buses, tmp_path, monkeypatch):  # noqa: F811
     peer.subscribe(peer.keys.weights, "weights")
     peer.subscribe(peer.keys.round, "round")
     deadline = time.monotonic() + WAIT_S
-    while (event := peer.next_event(timeout=0.1)) is None:
+    while peer.next_event(timeout=0.1) is None:
         assert time.monotonic() < deadline, "the peer never heard the learner"
         hub.put_bytes(hub.keys.weights, service.weights_payload)
     while peer.next_event(timeout=0.3) is not None:

@@ -282,9 +282,9 @@ class LearnerService:
         keys = self.bus.keys
         with self.clock.timing("publish"):
             self.recorder.record(self.core.step, stats)
-            self.bus.put(keys.metrics, "metrics", {"step": self.core.step, "version": self.core.version,
-                                                   "values": {k: float(v) for k, v in stats.items()}},
-                         droppable=True)
+            self.bus.put(keys.metrics, "metrics", messages.metrics(
+                step=self.core.step, version=self.core.version, values={k: float(v) for k, v in stats.items()}),
+                droppable=True)
         self.timeline.record(self.core.step, self.core.version, self.clock.take(), self.core.round_timelines)
 
     def finish(self) -> dict:
@@ -299,7 +299,7 @@ class LearnerService:
         report = self.request("finish", keys.rpc_finish, "final_report")
         summary = self.summary(report, wall=time.monotonic() - self.started)
         atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-        self.bus.put(keys.control, "control", {"command": "stop", "reason": "run finished"})
+        self.bus.put(keys.control, "control", messages.control(command="stop", reason="run finished"))
         self.wait_for_peers_to_leave(STOP_GRACE_S)
         return summary
 
@@ -394,8 +394,8 @@ class LearnerService:
         is alive but slow (up to round_timeout_s without progress: a new evaluation result counts,
         since a prune or the final evaluation may take longer) and while it is gone (up to
         peer_wait_s)."""
-        fields = {"version": self.core.version, "step": self.core.step, "incarnation": self.core.incarnation,
-                  **self.core.episodes_message()}
+        fields = messages.allocation_request(version=self.core.version, step=self.core.step,
+                                             incarnation=self.core.incarnation, **self.core.episodes_message())
         cfg = self.config
         wait = Wait(f"the design optimiser's {kind}", lambda: cfg.round_timeout_s if self.optimiser_alive
                     else cfg.peer_wait_s, self.stop,
@@ -439,7 +439,7 @@ def main(argv: list[str] | None = None) -> None:
             log.error("%s", exc)
             code = EXIT_FATAL if isinstance(exc, FatalError) else 1
             if not (args.supervised and code != EXIT_FATAL):  # else a restart finds no optimiser left to follow it
-                bus.put(bus.keys.control, "control", {"command": "stop", "reason": f"learner failed: {exc}"[:2000]})
+                bus.put(bus.keys.control, "control", messages.control(command="stop", reason=f"learner failed: {exc}"))
         else:
             code = 0
     sys.exit(code)
