@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.13.0
 ARGS   ?=
 
-.PHONY: install run test bench clean
+.PHONY: install run test test-fast bench clean
 
 $(VENV)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,9 @@ run: install
 
 test: install
 	$(PY) -m pytest -q -rs $(ARGS)
+
+test-fast: install
+	$(PY) -m pytest -q -m "not integration" $(ARGS)
 
 bench: install
 	$(PY) benchmarks/smd_study.py
