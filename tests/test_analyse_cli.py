@@ -3,11 +3,14 @@
 import json
 import math
 
+import pytest
 from runs import coaegis
 
 from coaegis.common.cases.glider.params import GliderParams
 from coaegis.common.cases.glider.performance import glide_polar, roll_mode
 from coaegis.common.cases.glider.wing_modes import wing_modes
+
+pytestmark = pytest.mark.integration
 
 
 def test_analyse_glider_json_reports_the_library_numbers_for_a_named_design():

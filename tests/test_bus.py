@@ -16,6 +16,8 @@ import pytest
 from coaegis.common import messages
 from coaegis.services.bus import Bus
 
+pytestmark = pytest.mark.integration
+
 WAIT_S = 10.0
 
 

@@ -74,6 +74,7 @@ def test_the_built_ins_are_registered_in_code_with_their_presets():
         build_config("nope")
 
 
+@pytest.mark.integration
 def test_coaegis_cases_lists_plugins_with_their_origin_and_errors(plugin_env):
     result = coaegis("cases", "--json", env=plugin_env)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -89,6 +90,7 @@ def test_coaegis_cases_lists_plugins_with_their_origin_and_errors(plugin_env):
     assert "| demo | plugin coaegis-demo-case 0.3 | a spring-mass-damper from a plugin |" in table.stdout
 
 
+@pytest.mark.integration
 def test_a_plugin_that_fails_to_import_is_refused_naming_it(plugin_env, tmp_path):
     result = coaegis("run", "broken", "--run-dir", str(tmp_path / "r"), env=plugin_env)
     assert result.returncode == 2
@@ -99,6 +101,7 @@ def test_a_plugin_that_fails_to_import_is_refused_naming_it(plugin_env, tmp_path
     assert unknown.returncode == 2 and "unknown case 'nope'" in unknown.stderr
 
 
+@pytest.mark.integration
 def test_a_plugin_case_runs_end_to_end_on_its_own_preset(plugin_env, tmp_path):
     run_dir = tmp_path / "demo"
     result = coaegis("run", "demo", "--workers", "1", "--run-dir", str(run_dir), "--no-progress", env=plugin_env,

@@ -5,12 +5,15 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 from runs import coaegis, run_short
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
 from coaegis.services.report.compare import compare_runs, render
 from coaegis.services.report.data import load_run
 from coaegis.services.report.evaluate import reevaluate
+
+pytestmark = pytest.mark.integration
 
 
 def metric_steps(run_dir):

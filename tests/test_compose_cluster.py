@@ -160,6 +160,7 @@ def healthcheck_argv(service: dict) -> list[str] | None:
 
 # --- validation -------------------------------------------------------------------------------
 
+@pytest.mark.integration
 def test_compose_file_is_valid():
     checked = []
     env = {**{k: v for k, v in os.environ.items() if k in ("PATH", "HOME")}, **SETTINGS}
@@ -352,6 +353,7 @@ def run_cluster(topo, tmp_path, worker_delay_ms: float = 0.0) -> dict:
     return summary
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(600)  # run_cluster's waits: dependencies 60 s, the start 60 s, health 60 s, the learner
 # 120 s, three peers 30 s each
 def test_cluster_runs_across_namespaces(topology, tmp_path):
@@ -362,6 +364,7 @@ def test_cluster_runs_across_namespaces(topology, tmp_path):
           f"test {summary['test_wall_s']:.1f} s)", file=sys.stderr)
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(600)  # as above
 def test_cluster_with_50ms_worker_latency(topology, tmp_path):
     summary = run_cluster(topology, tmp_path, worker_delay_ms=50.0)

@@ -58,6 +58,7 @@ def fly_synthetic(core, request, lengths=None):
     assert core.evaluation_complete
 
 
+@pytest.mark.integration
 def test_paper_schedule_prunes_where_the_paper_shows_it():
     """SMD preset: evaluation-and-prune stages at steps 61 440, 122 880 and 184 320 (the paper's
     figures show the stages at 61 440 and 184 320), halving 8 -> 4 -> 2 -> 1 components."""
@@ -130,6 +131,7 @@ def one_round(workers):
     return learner, outputs
 
 
+@pytest.mark.integration
 def test_learner_batch_does_not_depend_on_the_worker_split():
     a, out_a = one_round(["w1"])
     b, out_b = one_round(["w1", "w2", "w3"])
@@ -142,6 +144,7 @@ def test_learner_batch_does_not_depend_on_the_worker_split():
         assert stats_a[key] == stats_b[key], key
 
 
+@pytest.mark.integration
 def test_a_shortened_last_round_lands_exactly_on_total_steps():
     # 4 slots x 16 steps = 64 per round; 168 = 2 full rounds + one of 10 steps per slot.
     config = build_config("smd", overrides={"n_env": 4, "n_step": 16, "total_steps": 168, "n_design": 2})
@@ -164,6 +167,7 @@ def test_a_shortened_last_round_lands_exactly_on_total_steps():
     assert learner.step == config.total_steps == 168 and learner.finished and learner.version == 3
 
 
+@pytest.mark.integration
 def test_learner_refuses_fragments_without_a_round_of_the_wrong_shape_and_early_updates():
     learner, outs = one_round(["w1", "w2"])
     fragment = outs["w1"][0]
@@ -233,6 +237,7 @@ def test_worker_restarts_every_slot_at_an_epoch_start_and_keeps_them_within_one(
     np.testing.assert_array_equal(fresh.designs, second["designs"])
 
 
+@pytest.mark.integration
 def test_a_worker_answers_a_long_evaluation_in_blocks_the_optimiser_takes_one_by_one():
     """A share of more than one block (eval_block(n_env) items) comes back as one result per
     block, each flown with the item at its row of a block-sized batch: the same returns
@@ -277,6 +282,7 @@ def test_a_worker_answers_a_long_evaluation_in_blocks_the_optimiser_takes_one_by
     assert optimiser.add_eval_result(chunks[0]) and optimiser.eval_items_done() == len(items)  # sent twice: once
 
 
+@pytest.mark.integration
 def test_lost_worker_slots_are_reassigned_and_the_batch_completes():
     config, case = small_config(), get_case("smd")
     learner, optimiser = LearnerCore(config, case), OptimiserCore(config, case)
@@ -459,6 +465,7 @@ def test_adaptive_evaluation_stops_once_separated_and_runs_to_the_cap_on_a_coin_
     assert evaluate_until_decided(gmm_core(eval_max_batches=1), coin)["batches"] == 1
 
 
+@pytest.mark.integration
 def test_a_prune_waits_until_the_policy_keeps_some_components_designs_alive():
     """prune_min_length: while every evaluation episode ends early (the env terminated it), the
     scheduled prune drops nothing and is recorded as postponed; the next N_prune boundary tries
@@ -521,6 +528,7 @@ def test_a_postponed_prune_flies_one_batch_however_unresolved():
     assert core.finish_prune_evaluation() == [] and core.prune_postponed
 
 
+@pytest.mark.integration
 def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
     sample, _, updates_sample = drive_schedule(build_config("smd"))
     config = build_config("smd", overrides={"final_phase": "fix"})
@@ -543,6 +551,7 @@ def test_final_phase_fix_trains_on_the_survivors_mean_after_the_last_prune():
         build_config("smd", overrides={"final_phase": "shrink"})
 
 
+@pytest.mark.integration
 def test_final_phase_choose_fixes_the_best_of_the_survivors_mean_and_draws_after_the_last_prune():
     sample, _, updates_sample = drive_schedule(build_config("smd"))
     config = build_config("smd", overrides={"final_phase": "choose", "final_candidates": 5, "final_episodes": 3})
@@ -589,6 +598,7 @@ def test_final_phase_choose_needs_candidates_to_choose_among():
     assert build_config("smd", overrides={"final_phase": "choose", "final_candidates": 1}).final_phase == "choose"
 
 
+@pytest.mark.integration
 def test_outer_weights_raw_reaches_the_mixture_and_changes_its_path_not_its_schedule():
     standard, prunes_standard, updates_standard = drive_schedule(build_config("smd"))
     raw, prunes_raw, updates_raw = drive_schedule(build_config("smd", overrides={"outer_weights": "raw"}))
@@ -697,6 +707,7 @@ def test_prune_min_return_is_checked_and_written_only_when_set(tmp_path):
         assert build_config("glider", file=path) == config
 
 
+@pytest.mark.integration
 def test_an_episode_budget_gives_fewer_components_more_batches():
     """eval_max_episodes: while a prune stays unresolved it flies as many batches as the budget
     pays for at its number of live components, never fewer than eval_max_batches."""

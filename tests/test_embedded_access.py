@@ -31,6 +31,8 @@ from coaegis.services.bus import zenoh_config
 from coaegis.services.keys import Keys
 from coaegis.services.router import embedded
 
+pytestmark = pytest.mark.integration
+
 OBSERVE_S = 5.0  # how long a stranger gets to see (and not see) the run
 FORGED = "f0rged00"  # the strangers' learner incarnation
 STOP = messages.encode("control", {"command": "stop", "reason": "a stranger says so"})

@@ -12,6 +12,8 @@ import pytest
 from coaegis.common.cases import EVAL_STREAM, slot_seed
 from coaegis.services.report.evaluate import episode_seeds, prepare, reevaluate
 
+pytestmark = pytest.mark.integration
+
 
 def evaluate(*args):
     return subprocess.run([sys.executable, "-m", "coaegis.services.cli", "evaluate", *args], capture_output=True, text=True,

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.integration
+
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "coaegis-pendulum"
 ENV = "coaegis_pendulum:DesignPendulum-v0"

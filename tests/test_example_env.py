@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.integration
+
 EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "examples" / "coaegis-pendulum"
 G = 9.81  # m/s^2, PendulumParams.gravity
 

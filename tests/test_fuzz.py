@@ -6,7 +6,10 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from runs import SHORT, VOLATILE
+
+pytestmark = pytest.mark.integration
 
 
 def test_fuzzed_run_rejects_everything_and_matches_the_undisturbed_run(short_run, tmp_path):

@@ -31,6 +31,7 @@ def _batch(designs, params, seeds=None):
     return b
 
 
+@pytest.mark.integration
 def test_trimmed_glide_settles_at_the_wing_polars_glide_ratio():
     # Started near the trim speed so the lightly damped phugoid dies out within the run.
     p = GliderParams(mission_time=1000.0, start_altitude=2000.0, start_airspeed=8.0, **STILL)
@@ -50,6 +51,7 @@ def test_trimmed_glide_settles_at_the_wing_polars_glide_ratio():
     assert 1 / math.tan(gamma) == pytest.approx(cl / (p.aerofoil.linear_cd(cl) + induced), rel=1e-2)
 
 
+@pytest.mark.integration
 def test_a_thermal_core_climbs_a_circling_glider():
     # One wide updraft on a large field, centred on the start; the same circling glider with
     # the updraft switched off is the reference. In air rising at w the glider's motion relative
@@ -78,6 +80,7 @@ def test_a_thermal_core_climbs_a_circling_glider():
     assert climb - glide == pytest.approx(lift, rel=0.05)
 
 
+@pytest.mark.integration
 def test_design_space_is_stable_at_rest_in_a_glide_and_under_random_commands():
     s, ar = np.meshgrid(np.linspace(0.04, 0.3, 4), np.linspace(4, 24, 4))
     designs = np.c_[s.ravel(), ar.ravel()]
@@ -252,6 +255,7 @@ print("OK", os.environ.get("MUJOCO_GL"), float(frame.std()))
 """
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("order", ["package-first", "mujoco-first"])
 def test_rgb_array_renders_on_a_headless_machine_with_no_variables_set(order):
     """As an outside user runs it: no MUJOCO_GL, no display. Imported first, coaegis picks
@@ -271,6 +275,7 @@ def test_rgb_array_renders_on_a_headless_machine_with_no_variables_set(order):
         assert out.returncode == 0 and "checked" in out.stdout, out.stdout + out.stderr[-3000:]
 
 
+@pytest.mark.integration
 def test_a_users_own_gl_choice_is_kept_and_its_failure_says_what_to_do():
     env = {k: v for k, v in os.environ.items() if k not in ("PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")}
     out = subprocess.run([sys.executable, "-c", _RENDER, "package-first"], env={**env, "MUJOCO_GL": "glfw"},
@@ -278,6 +283,7 @@ def test_a_users_own_gl_choice_is_kept_and_its_failure_says_what_to_do():
     assert out.returncode == 3 and "MUJOCO_GL=egl" in out.stdout and "libegl1" in out.stdout, out.stdout + out.stderr
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(600)  # its waits: the run 300 s, the report 120 s, the flight; each names what it waited for
 def test_coaegis_run_glider_finishes_over_zenoh(tmp_path):
     """A shortened co-design run of the glider case through the real processes and topics:

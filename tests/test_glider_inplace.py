@@ -197,6 +197,7 @@ def worker_fragments(reuse: bool):
     return out, evals, worker.sims.built
 
 
+@pytest.mark.integration
 def test_a_worker_builds_its_models_once_and_its_results_do_not_change():
     reused, reused_evals, built_reused = worker_fragments(reuse=True)
     fresh, fresh_evals, built_fresh = worker_fragments(reuse=False)

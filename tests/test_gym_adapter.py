@@ -211,6 +211,7 @@ def _run(tmp_path, env_id, total, extra_env=None, timeout=150):
     return out, run_dir, time.monotonic() - started
 
 
+@pytest.mark.integration
 def test_a_deterministic_crash_stops_the_run_with_its_traceback(tmp_path):
     out, run_dir, took = _run(tmp_path, "SpringCrashes-v0", 4096)
     assert out.returncode != 0
@@ -226,6 +227,7 @@ def test_a_deterministic_crash_stops_the_run_with_its_traceback(tmp_path):
     assert "Traceback" in logs and "a deterministic bug at step 35" in logs  # each crash is in its worker's log
 
 
+@pytest.mark.integration
 def test_a_one_off_crash_costs_one_worker_and_the_run_finishes(tmp_path):
     marker = tmp_path / "crash-once"
     marker.write_text("")
@@ -242,6 +244,7 @@ def test_a_one_off_crash_costs_one_worker_and_the_run_finishes(tmp_path):
 
 # --- the other commands, for an env ----------------------------------------------------------
 
+@pytest.mark.integration
 def test_sweep_and_report_work_for_an_env(tmp_path):
     """`coaegis sweep --env` trains a fixed-design policy at each grid point (mode fixed), scores
     each on fresh episodes, and `coaegis report` reads a point's run directory like any other."""

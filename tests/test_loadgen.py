@@ -37,6 +37,7 @@ def setting():
     return config, get_case("smd")
 
 
+@pytest.mark.integration
 def test_fragments_are_accepted_and_episodes_carry_the_synthetic_return(setting):
     config, case = setting
     learner = LearnerCore(config, case)
@@ -93,6 +94,7 @@ def test_evaluation_answers_only_the_assigned_items_with_the_synthetic_return(se
     assert SyntheticWorker("absent", config, case, seed=1).handle_eval(request) is None
 
 
+@pytest.mark.integration
 def test_loadgen_rejects_a_bad_count_and_prefix():
     for args, field in ((["--count", "0"], "--count"), (["--count", "2", "--worker-prefix", "a/b"], "--worker-prefix")):
         proc = subprocess.run([sys.executable, "-m", "coaegis.services.loadgen", "--run", "x", *args],
@@ -100,6 +102,7 @@ def test_loadgen_rejects_a_bad_count_and_prefix():
         assert proc.returncode == 2 and field in proc.stderr
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(420)  # its waits: the learner 240 s, the load generator 30 s, its stats 10 s
 def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     """Eight synthetic workers, each with its own session through a router: the run ends on
@@ -154,6 +157,7 @@ def test_learner_and_optimiser_run_against_many_synthetic_workers(tmp_path):
     assert summary["best_eval_return"] == pytest.approx(max(scores), rel=1e-9)
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(240)  # its waits: the load generator's exit 90 s, the probe token 20 s
 def test_synthetic_workers_of_another_case_never_declare_a_token(tmp_path):
     """As real workers: a token only after the first weights show the run's case. Load generated

@@ -14,6 +14,8 @@ import pytest
 
 from runs import SHORT, VOLATILE, coaegis, run_short  # noqa: F401  (short_run comes from conftest)
 
+pytestmark = pytest.mark.integration
+
 
 def tensorboard_tags(tb_dir: Path) -> set[str]:
     """Read scalar tags from TFRecord event files (length, crc, Event proto, crc)."""

@@ -31,6 +31,7 @@ async def _serve(token):
     return runner, f"http://127.0.0.1:{runner.addresses[0][1]}"
 
 
+@pytest.mark.integration
 def test_the_token_opens_the_dashboard_once_then_the_cookie_does():
     async def scenario():
         runner, base = await _serve("s3cret-token")
@@ -58,6 +59,7 @@ def test_the_token_opens_the_dashboard_once_then_the_cookie_does():
     asyncio.run(scenario())
 
 
+@pytest.mark.integration
 def test_a_dashboard_on_loopback_asks_for_nothing():
     async def scenario():
         runner, base = await _serve(None)

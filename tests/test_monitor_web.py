@@ -42,7 +42,7 @@ VOLATILE = {"run", "wall_time_s", "steps_per_s", "bus_wait_s"}
 RUN_TIMEOUT_S = 150.0
 # The scenario fixture (paid by the first test) waits for two runs of up to RUN_TIMEOUT_S each,
 # a page 30 s and the final state 15 s; each of those waits names what it waited for.
-pytestmark = pytest.mark.timeout(480)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(480)]
 
 PAGE_PROBE = """
 const m = window.coaegisMonitor;

@@ -22,6 +22,8 @@ from coaegis.services.learner.core import LearnerCore
 from coaegis.services.rollout_worker.service import WorkerService
 from coaegis.services.runtime import ServiceError
 
+pytestmark = pytest.mark.integration
+
 WAIT_S = 10.0
 
 

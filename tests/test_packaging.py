@@ -25,6 +25,7 @@ def test_the_package_list_is_the_tree():
     assert listed == tree
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_the_wheel_holds_coaegis_only_with_its_data_files(tmp_path):
     src = tmp_path / "src"  # (setuptools builds in the source tree: a copy keeps the checkout clean)
@@ -44,6 +45,7 @@ def test_the_wheel_holds_coaegis_only_with_its_data_files(tmp_path):
     assert "coaegis = coaegis.services.cli:main" in entry
 
 
+@pytest.mark.integration
 def test_the_halves_refuse_a_second_name():
     for name in ("common", "services"):
         out = subprocess.run([sys.executable, "-c", f"import {name}"], cwd=REPO, capture_output=True, text=True,
@@ -51,6 +53,7 @@ def test_the_halves_refuse_a_second_name():
         assert out.returncode == 1 and f"import coaegis.{name}, not {name}" in out.stderr, out.stderr[-2000:]
 
 
+@pytest.mark.integration
 def test_import_coaegis_registers_the_envs_without_torch():
     code = ("import sys, gymnasium as gym, coaegis\n"
             "env = gym.make('coaegis/SpringMassDamper-v0')\n"

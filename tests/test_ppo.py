@@ -128,6 +128,7 @@ def test_numpy_policy_matches_the_torch_actor_critic():
     assert all(np.array_equal(a, b) for a, b in zip(again, (action, logprob, value)))
 
 
+@pytest.mark.integration
 def test_flat_buffer_adam_and_clip_equal_per_tensor_ones_to_the_bit():
     torch.manual_seed(0)
     plain = ActorCritic(3, 1, 2)
@@ -197,6 +198,7 @@ def evaluate(policy, env_seed, episodes=64):
     return total.mean()
 
 
+@pytest.mark.integration
 def test_ppo_learns_design_conditioned_reaching():
     torch.set_num_threads(1)
     n, T, updates = 16, 60, 45
@@ -256,6 +258,7 @@ def test_invalid_hyperparameters_name_the_field():
         PPOConfig(clip_coef=0.0)
 
 
+@pytest.mark.integration
 def test_a_rollout_worker_imports_neither_torch_nor_scipy():
     """Workers act with the numpy policy: importing the worker service pulls in neither torch
     (~2 s and ~300 MB) nor scipy.stats (~1.4 s), so a worker starts in a fraction of a second."""

@@ -23,7 +23,7 @@ NEEDED = 0.9
 RUN = ["run", "ppf", "--workers", "2", "--seed", "0", "--no-progress", "--total-steps", "32768",
        "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=2", "--set", "n_freeze=1", "--set", "n_prune=1",
        "--set", "n_eval=4", "--set", f"prune_min_length={NEEDED}"]
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
 
 @pytest.fixture(scope="module")

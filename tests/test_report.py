@@ -70,6 +70,7 @@ def study(tmp_path_factory) -> dict[tuple[str, int], Path]:
     return dirs
 
 
+@pytest.mark.integration
 def test_report_of_a_study_writes_every_figure(study, tmp_path):
     out = tmp_path / "report"
     result = report(*map(str, study.values()), "--out", str(out))
@@ -99,6 +100,7 @@ def test_report_of_a_study_writes_every_figure(study, tmp_path):
     assert "| gmm |" in md and "| uniform |" in md
 
 
+@pytest.mark.integration
 def test_prune_figure_draws_each_components_standard_error(study):
     """The error bars are the recorded mean ± 1 s.e.; the records are the optimiser's own N_eval returns."""
     from coaegis.services.report import prune_figures
@@ -122,6 +124,7 @@ def test_prune_figure_draws_each_components_standard_error(study):
         assert (y0, y1) == pytest.approx((r["mean"] - r["sem"], r["mean"] + r["sem"]))
 
 
+@pytest.mark.integration
 def test_reward_curve_aggregates_seeds_per_mode(study):
     runs = [load_run(d) for d in study.values()]
     fig = figures.reward_figure(runs)
@@ -147,6 +150,7 @@ def test_reward_curve_aggregates_seeds_per_mode(study):
     assert all(r.run_id in figure_text(fig) for r in runs)
 
 
+@pytest.mark.integration
 def test_a_studys_list_of_run_ids_stays_below_the_axis_label_and_inside_the_figure(study):
     """Twenty-one runs (a seven-seed study of three modes) name themselves in a footer of several
     lines; it must not cover the x-axis label or the tick labels, nor run past the right edge."""
@@ -170,6 +174,7 @@ def test_a_studys_list_of_run_ids_stays_below_the_axis_label_and_inside_the_figu
         assert all(r.run_id in footer.get_text().replace("\n", " ") for r in some)
 
 
+@pytest.mark.integration
 def test_landscape_at_requested_steps_labels_units_and_prunes(study, tmp_path, capsys):
     gmm = study[("gmm", 0)]
     out = tmp_path / "one"
@@ -221,6 +226,7 @@ def write_ppf_run(run_dir: Path) -> None:
         "best_design": {"x_cg_w": -0.14, "k_alpha": 159.0, "k_beta": 11.5}, "best_eval_return": -90.0}))
 
 
+@pytest.mark.integration
 def test_ppf_report_draws_critical_speeds_root_locus_and_the_pairwise_grid(tmp_path, capsys):
     write_ppf_run(tmp_path / "ppf")
     out = tmp_path / "out"
@@ -319,6 +325,7 @@ def test_glider_flight_path_needs_a_final_design_and_a_policy(tmp_path, capsys):
     assert code == 2 and "not a directory" in err
 
 
+@pytest.mark.integration
 def test_glider_runs_are_drawn_over_the_maps_of_analyse_glider_grid(tmp_path, capsys):
     from coaegis.common.cases.glider.flight_metrics import METRICS
 
@@ -342,6 +349,7 @@ def test_glider_runs_are_drawn_over_the_maps_of_analyse_glider_grid(tmp_path, ca
         assert code == 2 and "--glider-maps" in err and why in err
 
 
+@pytest.mark.integration
 def test_a_report_names_no_directory_of_this_machine(study, tmp_path, monkeypatch):
     """Every text of every figure, and report.md, name runs by id or by a path relative to the
     report: nothing that holds the absolute directory the runs sit in."""

@@ -8,12 +8,15 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from coaegis.common.cases import get_case
 from coaegis.services.learner.core import LearnerCore
 from coaegis.services.rollout_worker.service import WorkerService
 
 from test_one_learner import WAIT_S, _allocation, buses, pump, put_until, small_config, weights  # noqa: F401
+
+pytestmark = pytest.mark.integration
 
 
 def deliver(sender, worker, key: str, kind: str, messages: list[dict]) -> None:

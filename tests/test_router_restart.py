@@ -12,6 +12,8 @@ import pytest
 
 from coaegis.common.config import build_config, to_toml
 
+pytestmark = pytest.mark.integration
+
 ROUTER_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router.json5"
 
 

@@ -132,11 +132,13 @@ def test_certs_writes_secrets_0600_and_refuses_to_overwrite(creds, capsys):
     assert dict(line.split(":", 1) for line in (creds / "passwords.txt").read_text().splitlines()) == users
 
 
+@pytest.mark.integration
 def test_legitimate_role_connects(router, creds, session):
     s = session(router, role(creds, "worker"))
     assert len(s.info.routers_zid()) == 1
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("variant", ["nothing", "certificate_only", "password_only", "wrong_password",
                                      "wrong_user"])
 def test_client_without_valid_credentials_is_refused(router, creds, session, variant):
@@ -158,12 +160,14 @@ def test_client_without_valid_credentials_is_refused(router, creds, session, var
         session(router, conf)
 
 
+@pytest.mark.integration
 def test_plain_tcp_client_cannot_connect_to_the_tls_endpoint(router, session):
     tcp = router.replace("tls/localhost", "tcp/127.0.0.1")
     with pytest.raises(zenoh.ZError):
         session(tcp, {"connect": {"timeout_ms": 0, "exit_on_failure": True}})
 
 
+@pytest.mark.integration
 def test_worker_cannot_put_weights_rounds_or_allocations(router, creds, session):
     learner = session(router, role(creds, "learner"))
     optimiser = session(router, role(creds, "optimiser"))
@@ -204,6 +208,7 @@ def test_worker_cannot_put_weights_rounds_or_allocations(router, creds, session)
         sub.undeclare()
 
 
+@pytest.mark.integration
 def test_worker_cannot_answer_the_optimisers_queries(router, creds, session):
     """The worker's queryable is declared first, the optimiser's legitimate one after it: once
     the learner's query is answered by the optimiser (the control), routes are up, and the
@@ -226,6 +231,7 @@ def test_worker_cannot_answer_the_optimisers_queries(router, creds, session):
     q.undeclare()
 
 
+@pytest.mark.integration
 def test_queries_reach_only_the_queryables_a_role_may_ask(router, creds, session):
     """The learner's allocation query and the monitor's distribution query are answered by the
     optimiser; the monitor's query of the optimiser's rpc keys never reaches it."""
@@ -253,6 +259,7 @@ def test_queries_reach_only_the_queryables_a_role_may_ask(router, creds, session
         q.undeclare()
 
 
+@pytest.mark.integration
 def test_monitor_cannot_put_anything(router, creds, session):
     monitor = session(router, role(creds, "monitor"))
     observer = session(router, role(creds, "monitor"))
@@ -293,6 +300,7 @@ def test_monitor_cannot_put_anything(router, creds, session):
         sub.undeclare()
 
 
+@pytest.mark.integration
 def test_short_run_through_the_secure_router(creds, tmp_path):
     """Optimiser, learner and two workers as processes, each with its role's config, in client mode
     through the TLS router on loopback. The workers start first and wait for the router."""
@@ -328,6 +336,7 @@ def test_short_run_through_the_secure_router(creds, tmp_path):
         procs.stop_all()
 
 
+@pytest.mark.integration
 def test_router_runs_until_sigterm(tmp_path):
     """`coaegis router` (open profile here) serves until SIGTERM, then exits 0; a bad --certs
     directory is an error before anything listens."""

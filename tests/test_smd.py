@@ -110,6 +110,7 @@ def test_rollout_matches_fine_ode_integration():
         assert r[0] == pytest.approx(-((x_ref[n] - s[0]) ** 2), rel=1e-8, abs=1e-12)
 
 
+@pytest.mark.integration
 def test_batch_equals_single_slot_runs():
     seeds = [3, 1, 4, 1_000_003, 5, 9, 2, 6]
     designs = np.array([[1, 1], [-1, -1], [0.2, -0.3], [0, 0], [-0.5, 0.9], [1, -1], [0.7, 0.1], [-1, 0]])

@@ -175,6 +175,7 @@ def test_run_argv_is_the_coaegis_run_command(tmp_path):
                                                                        "--workers", "2"]
 
 
+@pytest.mark.integration
 def test_execute_cleans_stale_state_and_reports_exit_codes(tmp_path):
     gmm0, fixed0, gmm1 = plan(SPEC, tmp_path)[:3]
     make_run_dir(gmm0)
@@ -231,6 +232,7 @@ def test_aggregate_numbers_from_fabricated_summaries(tmp_path):
 
 # --- end to end ---------------------------------------------------------------------------------
 
+@pytest.mark.integration
 def test_tiny_study_end_to_end_then_nothing_reruns(tmp_path):
     """smd, 2 seeds x (gmm, fixed), two rounds per run, two runs at a time (each run is mostly process
     start-up, so on two cores that is faster than one after another) through the real CLI."""
@@ -411,6 +413,7 @@ def assert_trained_alike(dirs: list[Path]) -> None:
         [[r.split(",")[i] for i in learned] for r in rows[1][1:]]
 
 
+@pytest.mark.integration
 def test_a_uniform_run_trains_and_chooses_the_same_whatever_the_gmm_only_fields_say(tmp_path):
     """GMM_ONLY_FIELDS may differ between a uniform run and its resume at a later preset: two uniform
     runs that differ in every one of them end with bit-identical policies, training metrics and
@@ -430,6 +433,7 @@ def test_a_uniform_run_trains_and_chooses_the_same_whatever_the_gmm_only_fields_
     assert "final_pruned_candidates" not in summaries[1]
 
 
+@pytest.mark.integration
 def test_a_fixed_run_trains_the_same_whatever_the_outer_loop_fields_say(tmp_path):
     """OUTER_LOOP_FIELDS may differ between a sweep's points and their retraining: two fixed runs
     that differ in every one of them end with bit-identical policies and training metrics."""
@@ -494,6 +498,7 @@ def test_retrain_names_whose_designs_are_retrained_and_study_md_says_whose_are_n
     assert "- uniform: 1 of 1 near-optimal" in md and "- gmm: not retrained (`--retrain uniform`)" in md
 
 
+@pytest.mark.integration
 def test_final_designs_are_retrained_and_judged_against_the_sweep(tmp_path):
     from coaegis.services.report.evaluate import reevaluate
     from coaegis.services.sweep.core import near_optimal

@@ -11,6 +11,8 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.integration
+
 # The child notes a SIGTERM in its file and leaves; a SIGKILL leaves no note.
 CHILD = """
 import signal, sys, time

@@ -131,6 +131,7 @@ def test_collect_scores_only_points_whose_every_seed_finished(tmp_path):
     json.dumps(sweep, allow_nan=False)
 
 
+@pytest.mark.integration
 def test_a_crashed_run_is_retried_as_a_new_process(tmp_path):
     """The first start of the run exits 3 (and leaves a mark); the retry then succeeds."""
     spec = build_spec("smd", "2x2", (0,), total_steps=4096, sets=("n_env=8",))
@@ -189,6 +190,7 @@ def test_heat_map_of_three_axes_draws_a_panel_per_value_and_marks_the_best(tmp_p
 
 # --- end to end ----------------------------------------------------------------------------------
 
+@pytest.mark.integration
 def test_tiny_sweep_end_to_end_then_nothing_reruns(tmp_path, short_run):
     """smd, a 2x2 grid of two-round fixed-design runs, two at a time, through the real CLI; each
     point's score is its run flown again by `coaegis evaluate`'s code; the co-design run of the

@@ -1,70 +1,112 @@
-"""The unit tier (`pytest -m "not integration"`) stays free of processes and transport: the rule
-in tests/conftest.py finds them through helpers and fixtures, and no collected test of the unit
-tier uses a fixture that starts a run, a router, a Zenoh session, a namespace or a browser."""
+"""The tiers of tests/conftest.py: its guard fails an unmarked test that starts a process or opens
+a Zenoh session, and the fixtures that start processes are used only by tests marked integration."""
 
 from __future__ import annotations
 
-import importlib
-import math
+import os
+import shutil
 import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import conftest
 
-# Fixtures that start processes or transport. The scan must find each one by itself (so a
-# change to the helpers that hid them would fail here), and no unit test may use them.
-PROCESS_FIXTURES = {"short_run", "final_choice_run", "unfinished_run", "buses", "pair", "router", "topology",
-                    "scenario"}
+# The fixtures that start a run, a router, a Zenoh session, a namespace or a browser, by name (a
+# unit test's own fixture must not take one of these names).
+PROCESS_FIXTURES = {
+    "short_run", "final_choice_run",  # conftest.py: the reference study
+    "unfinished_run",  # test_embedded_access.py
+    "pair",  # test_bus.py: two Buses
+    "buses",  # test_one_learner.py (also test_round_repeats.py, test_waits.py): Zenoh sessions
+    "topology",  # test_compose_cluster.py: _netns.Topology
+    "router", "session",  # test_secure_router.py: _cluster.Procs, Zenoh sessions
+    "scenario",  # test_monitor_web.py: a run, the monitor, _browser
+    "run_dir",  # test_prune_waits.py (test_embedded_access.py's is over unfinished_run)
+    "study",  # test_report.py
+    "sites",  # test_example_case.py: pip installs
+    "results",  # test_example_env.py
+}
+
+SAMPLE = '''
+import multiprocessing
+import subprocess
+import sys
+
+import pytest
 
 
-def _spawn():
-    return subprocess.run(["true"], check=False)
+def test_unmarked_subprocess():
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
 
 
-def _through_a_helper():
-    return _spawn()
+def test_unmarked_subprocess_whose_error_is_swallowed():
+    try:
+        subprocess.run([sys.executable, "-c", "pass"], check=True)
+    except Exception:
+        pass
 
 
-class _Launcher:
-    def start(self):
-        return _through_a_helper()
+def test_unmarked_multiprocessing():
+    p = multiprocessing.Process(target=print)
+    p.start()
+    p.join()
 
 
-def _pure(x):
-    return [math.sqrt(v) for v in range(x)]
+def test_unmarked_zenoh():
+    import zenoh
+    zenoh.open(zenoh.Config())
 
 
-# (looked up by name: a test that loaded these functions would itself reach a process)
-SAMPLES = {"spawn": _spawn, "helper": _through_a_helper, "launcher": _Launcher, "pure": _pure}
+@pytest.fixture
+def spawned():
+    return subprocess.run([sys.executable, "-c", "print(1)"], capture_output=True, text=True, check=True).stdout
 
 
-def test_the_scan_follows_helpers_and_classes_and_leaves_pure_code_alone():
-    assert conftest.reaches_transport(SAMPLES["spawn"]) == "subprocess"
-    assert conftest.reaches_transport(SAMPLES["helper"]) == "_spawn -> subprocess"
-    assert conftest.reaches_transport(SAMPLES["launcher"]).endswith("subprocess")
-    assert conftest.reaches_transport(SAMPLES["pure"]) is None
+def test_unmarked_fixture(spawned):
+    pass
 
 
-def test_no_unit_test_uses_a_process_fixture():
+@pytest.mark.integration
+def test_marked(spawned):
+    assert spawned == "1\\n"
+
+
+def test_unmarked_pure():
+    assert sum(range(4)) == 6
+'''
+
+
+@pytest.mark.integration
+def test_the_guard_fails_every_unmarked_test_that_starts_a_process(tmp_path):
+    tests = Path(conftest.__file__).parent
+    shutil.copy(tests / "conftest.py", tmp_path / "conftest.py")
+    (tmp_path / "pytest.ini").write_text("[pytest]\naddopts = --strict-markers\nmarkers =\n    integration: x\n")
+    (tmp_path / "test_sample.py").write_text(SAMPLE)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tests), str(tests.parent), os.environ.get("PYTHONPATH", "")])}
+    result = subprocess.run([sys.executable, "-m", "pytest", "-rA", "-p", "no:cacheprovider", "test_sample.py"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    outcomes = {line.split()[1].split("::")[1]: line.split()[0] for line in result.stdout.splitlines()
+                if line.startswith(("PASSED ", "FAILED ", "ERROR "))}
+    assert outcomes == {"test_unmarked_subprocess": "FAILED", "test_unmarked_subprocess_whose_error_is_swallowed": "FAILED",
+                        "test_unmarked_multiprocessing": "FAILED", "test_unmarked_zenoh": "FAILED",
+                        "test_unmarked_fixture": "ERROR", "test_marked": "PASSED", "test_unmarked_pure": "PASSED"}, \
+        result.stdout[-5000:] + result.stderr[-2000:]
+    assert result.stdout.count("mark it @pytest.mark.integration") >= 5, result.stdout[-5000:]
+
+
+def test_process_fixtures_are_used_only_by_marked_tests():
     # conftest.COLLECTED holds the whole suite as collected, also under -m "not integration"
-    users = [f"{nodeid} uses {name}" for nodeid, (reason, fixtures) in conftest.COLLECTED.items()
-             if reason is None for name in fixtures if name in PROCESS_FIXTURES]
-    assert not users, "unit-tier tests using process fixtures:\n" + "\n".join(users)
+    unmarked = sorted(f"{nodeid} uses {name}" for nodeid, (marked, names) in conftest.COLLECTED.items()
+                      if not marked for name in PROCESS_FIXTURES.intersection(names))
+    assert not unmarked, "mark these @pytest.mark.integration:\n" + "\n".join(unmarked)
 
 
-def test_the_scan_finds_a_process_in_every_process_fixture():
-    used = {(name, func) for _, fixtures in conftest.COLLECTED.values()
-            for name, funcs in fixtures.items() if name in PROCESS_FIXTURES for func in funcs}
-    unseen = sorted(f"{func.__module__}.{name}" for name, func in used if not conftest.reaches_transport(func))
-    assert not unseen, f"the scan in tests/conftest.py no longer sees a process in {unseen}"
-
-
-def test_every_slow_entry_names_a_test():
-    """A renamed slow test would otherwise fall silently into the unit tier."""
-    stale = []
-    for entry in conftest.SLOW:
-        path, _, name = entry.partition("::")
-        module = importlib.import_module(Path(path).stem)  # (tests/ is on sys.path, as for conftest)
-        if not callable(getattr(module, name.split("::")[0], None)):
-            stale.append(entry)
-    assert not stale, f"SLOW in tests/conftest.py names tests that do not exist: {stale}"
+def test_every_process_fixture_is_still_used():
+    """A renamed fixture would otherwise drop out of the check above unnoticed."""
+    modules = {nodeid.split("::")[0].rpartition("/")[2] for nodeid in conftest.COLLECTED}
+    if {p.name for p in Path(conftest.__file__).parent.glob("test_*.py")} - modules:
+        pytest.skip("only a part of the suite is collected")
+    used = {name for _, names in conftest.COLLECTED.values() for name in names}
+    assert not PROCESS_FIXTURES - used, f"no test uses {sorted(PROCESS_FIXTURES - used)}: rename them here"

@@ -9,6 +9,8 @@ from coaegis.services.runtime import ServiceError, StopFlag, pump_until
 
 from test_one_learner import buses  # noqa: F401
 
+pytestmark = pytest.mark.integration
+
 
 def test_a_wait_that_sees_progress_outlasts_its_timeout_and_one_that_does_not_ends(buses):  # noqa: F811
     hub, _ = buses
