@@ -8,6 +8,8 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
+
 from coaegis.common import messages
 from coaegis.services.learner import service as learner_service
 from coaegis.services.learner.service import ResendTimer
@@ -99,6 +101,7 @@ def learner_and_peer(buses, tmp_path, monkeypatch):  # noqa: F811
     return service, peer
 
 
+@pytest.mark.integration
 def test_while_no_worker_is_live_the_weights_go_out_at_once_and_every_period(buses, tmp_path, monkeypatch):  # noqa: F811
     service, peer = learner_and_peer(buses, tmp_path, monkeypatch)
     seen = watch(service, service.wait_for_worker, peer)
@@ -109,6 +112,7 @@ def test_while_no_worker_is_live_the_weights_go_out_at_once_and_every_period(bus
     assert times[0] < PERIOD_S, times
 
 
+@pytest.mark.integration
 def test_a_waiting_round_and_its_weights_go_out_again_every_period(buses, tmp_path, monkeypatch):  # noqa: F811
     service, peer = learner_and_peer(buses, tmp_path, monkeypatch)
     service.workers = {"w1", "w2"}

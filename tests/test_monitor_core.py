@@ -18,7 +18,7 @@ from coaegis.services.monitor.service import LiveSource, MonitorError, parse_liv
 from coaegis.services.monitor.tui import progress_bar, render
 from coaegis.services.monitor.web import FrameHub, to_json
 
-MONITOR = Path(core.__file__).parent
+MONITOR = Path(core.__file__).resolve().parent
 SPACE2 = {"names": ["k", "c"], "lower": [-1.0, -1.0], "upper": [1.0, 1.0], "units": ["N/m", "N s/m"]}
 SPACE3 = {"names": ["x_cg_w", "k_alpha", "k_beta"], "lower": [-0.8, 50.0, 1.0], "upper": [0.4, 260.0, 30.0],
           "units": ["semi-chords", "N m/rad", "N m/rad"]}
@@ -385,5 +385,8 @@ def test_page_loads_only_its_own_files():
     js = (MONITOR / "static" / "app.js").read_text()
     assert not re.search(r"https?://", js)
     assert (MONITOR / "static" / "vendor" / "chart.js-LICENSE.md").read_text().startswith("The MIT License")
-    pyproject = (MONITOR.parents[1] / "pyproject.toml").read_text()
-    assert '"coaegis.services.monitor" = ["static/*.html", "static/*.js", "static/*.css", "static/vendor/*"]' in pyproject
+    import tomllib
+
+    data = tomllib.loads((MONITOR.parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert set(data["coaegis.services.monitor.static"]) == {"*.html", "*.js", "*.css"}  # every file the page loads
+    assert data["coaegis.services.monitor.static.vendor"] == ["*"]

@@ -30,6 +30,7 @@ def test_the_halves_are_links_to_the_top_level_folders():
         assert link.is_symlink() and link.resolve() == (REPO / half).resolve(), link
 
 
+@pytest.mark.integration
 def test_only_coaegis_is_importable_from_the_install():
     code = ("import importlib, coaegis, coaegis.common, coaegis.services.cli\n"
             "for name in ('common', 'services', 'tests', 'benchmarks', 'studies', 'coaegis.coaegis',\n"
