@@ -414,12 +414,32 @@ def _decode_distribution(m: dict) -> dict:
         "space": space,
         "components": comps,
         "ranking": _list(m, "ranking"),
-        "prune_events": _list(m, "prune_events"),
+        "n_prunes": _int(m, "n_prunes"),  # the records themselves: a prune_history query
         "postponed_prunes": _list(m, "postponed_prunes"),
         "recent_designs": _list(m, "recent_designs"),
         "n_updates": _int(m, "n_updates"),
         **final,
     }
+
+
+def _prune_record(r: Any, index: int) -> dict:
+    """One prune record as distribution.jsonl holds it: {"kind": "prune", "index", "step",
+    "version", "pruned", "survivors", ...the rest of the prune event}."""
+    if not isinstance(r, dict) or r.get("kind") != "prune":
+        raise MessageError("bad_type", f"prunes[{index}]: expected a prune record")
+    if _int(r, "index") != index:
+        raise MessageError("out_of_range", f"prunes[{index}]: index {r['index']}, the records go 0, 1, 2, ...")
+    _int(r, "step"), _int(r, "version")
+    for field in ("pruned", "survivors"):
+        ids = _list(r, field, 10_000)
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in ids):
+            raise MessageError("bad_type", f"prunes[{index}].{field}: expected component ids")
+    return r
+
+
+def _decode_prune_history(m: dict) -> dict:
+    """The optimiser's answer to a prunes query: every prune record so far, in index order."""
+    return {"prunes": [_prune_record(r, i) for i, r in enumerate(_list(m, "prunes", 10_000))]}
 
 
 def _decode_metrics(m: dict) -> dict:
@@ -457,6 +477,7 @@ DECODERS: dict[str, Callable[[dict], dict]] = {
     "finish_request": _decode_finish_request,
     "final_report": _decode_final_report,
     "distribution": _decode_distribution,
+    "prune_history": _decode_prune_history,
     "metrics": _decode_metrics,
     "control": _decode_control,
     "crash": _decode_crash,

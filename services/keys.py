@@ -37,6 +37,8 @@ class Keys:
         self.allocation = f"{base}/optimiser/allocation"
         # optimiser -> monitor (put, and queryable for late subscribers): mixture state
         self.distribution = f"{base}/optimiser/distribution"
+        # optimiser -> monitor (queryable): every prune record so far, which the states only count
+        self.prunes = f"{base}/optimiser/prunes"
         # optimiser -> workers: evaluation requests (deterministic policy)
         self.eval_request = f"{base}/optimiser/eval/request"
         # learner -> optimiser (queries): allocation for a policy version; end-of-run report

@@ -24,6 +24,7 @@ import torch
 
 from coaegis.common.cases import EVAL_STREAM, CaseSpec, slot_seed
 from coaegis.common.config import RunConfig
+from coaegis.common.distribution_log import prune_record
 from coaegis.common.mixture import GaussianMixture
 from coaegis.common.prune_record import component_records, unresolved_pairs
 from coaegis.common.partition import assign_slots
@@ -472,6 +473,8 @@ class OptimiserCore:
 
     # --- what the monitor sees -------------------------------------------------------------
     def distribution_state(self) -> dict:
+        """The state to publish: a query, it changes nothing. Its recent_designs are those observed
+        since the last take_recent(); the prunes so far are counted, their records are prune_records()."""
         if self.mode == "gmm":
             components = self.mixture.components()
         elif self.mode == "uniform":
@@ -483,17 +486,25 @@ class OptimiserCore:
             zeros = np.zeros((self.space.dim, self.space.dim)).tolist()
             components = [{"id": 0, "live": True, "mean": self.fixed_design.tolist(), "cov": zeros,
                            "scale_tril": zeros, "pruned_at": None}]
-        recent, self.recent = list(self.recent), deque(maxlen=512)
         return {
             "step": self.step, "version": self.version, "epoch": max(self.epoch, 0), "phase": self.phase,
             "mode": self.mode,
             "space": {"names": list(self.space.names), "lower": self.space.lower.tolist(),
                       "upper": self.space.upper.tolist(), "units": [p.unit for p in self.space.parameters]},
-            "components": components, "ranking": self.ranking, "prune_events": self.prune_events,
+            "components": components, "ranking": self.ranking, "n_prunes": len(self.prune_events),
             "postponed_prunes": self.postponed_prunes,
-            "recent_designs": recent, "n_updates": self.n_updates,
+            "recent_designs": list(self.recent), "n_updates": self.n_updates,
             **({"final_design": final} if (final := self.final_design_state()) is not None else {}),
         }
+
+    def take_recent(self) -> list[dict]:
+        """Drain the designs observed since the last call: a published state has shown them."""
+        recent, self.recent = list(self.recent), deque(maxlen=512)
+        return recent
+
+    def prune_records(self, start: int = 0) -> list[dict]:
+        """The prune events from the start-th on, each as its distribution.jsonl record."""
+        return [prune_record(i, e) for i, e in enumerate(self.prune_events[start:], start=start)]
 
     def n_live(self) -> int:
         return self.mixture.n_live if self.mixture is not None else 1
@@ -516,18 +527,20 @@ class OptimiserCore:
             self.mixture.load_state_dict(state["mixture"])
         # Latin hypercubes draw from children spawned off the seed sequence, and how many were
         # spawned is not part of the generator's state: restore it too, or a resumed uniform run
-        # would draw its first epochs' designs again. Checkpoints without it: one spawn per
-        # allocation drawn (uniform), the initial means' one (gmm), none (fixed).
-        legacy = {"uniform": state["epoch"] + 1, "gmm": 1}.get(self.mode, 0)
-        self.np_rng = respawned(self.np_rng, state.get("np_rng_spawned", legacy))
+        # would draw its first epochs' designs again. A checkpoint that lacks the count implies
+        # it: one spawn per allocation drawn (uniform), the initial means' one (gmm), none (fixed).
+        implied = {"uniform": state["epoch"] + 1, "gmm": 1}.get(self.mode, 0)
+        self.np_rng = respawned(self.np_rng, state.get("np_rng_spawned", implied))
         self.np_rng.bit_generator.state = state["np_rng"]
         self.torch_gen.set_state(state["torch_gen"])
         for name in ("allocation", "unclipped", "epoch", "step", "version", "outer_iterations", "n_updates",
                      "ranking", "prune_events", "eval_count", "last_update"):
             setattr(self, name, state[name])
-        self.eval_steps = state.get("eval_steps", 0)  # checkpoints of earlier versions did not count them
-        self.postponed_prunes = state.get("postponed_prunes", [])  # nor postponed prunes
-        self.choice = state.get("choice")  # nor final_phase = "choose"
+        # absent from checkpoints written without them: no evaluation steps counted, no prune
+        # postponed, no design chosen (final_phase = "choose")
+        self.eval_steps = state.get("eval_steps", 0)
+        self.postponed_prunes = state.get("postponed_prunes", [])
+        self.choice = state.get("choice")
         self.evaluation, self.evaluating, self.final_report, self.finished = None, False, None, False
         self.eval_batches = []
         self.observed = []

@@ -3,8 +3,9 @@
 It answers the learner's allocation queries (first finishing the outer iteration: updating
 the mixture on the complete episodes the learner reports, evaluating and pruning when due),
 publishes the allocation and the full distribution state after every change, answers queries
-for that state so a late subscriber needs no history, and appends every published state to
-distribution.jsonl. It checkpoints at the start of every outer iteration and keeps the last
+for that state, and for every prune record so far, so a late subscriber needs no history, and
+appends every published state to distribution.jsonl, each new prune's record once before it
+(common/distribution_log.py). It checkpoints at the start of every outer iteration and keeps the last
 few, so a learner resumed from an older checkpoint can be followed back exactly.
 """
 
@@ -20,6 +21,7 @@ import torch
 from coaegis.common import messages
 from coaegis.common.atomic_io import atomic_torch_save, atomic_write_text
 from coaegis.common.config import ConfigError, RunConfig
+from coaegis.common.distribution_log import LogError, parse
 from coaegis.services.bus import Bus, Event
 from coaegis.services.design_optimiser.core import OptimiserCore
 from coaegis.services.runtime import (
@@ -37,6 +39,7 @@ class OptimiserService:
         self.checkpoints = self.run_dir / "checkpoints"
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = open(self.run_dir / "distribution.jsonl", "a")
+        self.prunes_written = 0  # prune records distribution.jsonl holds
         latest = self.checkpoints / "optimiser.pt"
         if resume and latest.exists():
             self.core.load_state_dict(torch.load(latest, weights_only=False))
@@ -55,6 +58,7 @@ class OptimiserService:
         bus.queryable(keys.rpc_allocation, "allocation_request")
         bus.queryable(keys.rpc_finish, "finish_request")
         bus.queryable(keys.distribution, "distribution_query")
+        bus.queryable(keys.prunes, "prunes_query")
         self.publish_state()
         bus.declare_token(keys.live_optimiser)
 
@@ -67,6 +71,8 @@ class OptimiserService:
         if event.type == "query":
             if event.kind == "distribution_query":
                 self.reply_state(event)
+            elif event.kind == "prunes_query":
+                self.reply_prunes(event)
             elif self.busy:
                 self.deferred.append(event)
             else:
@@ -190,26 +196,37 @@ class OptimiserService:
                    progress=self.core.eval_items_done)  # workers answer block by block: a long evaluation progresses
 
     def trim_history(self) -> None:
-        """After going back to a checkpoint, drop the states published after it: they will be
-        published again, and distribution.jsonl should read as one run."""
+        """After going back to a checkpoint, drop the states and prune records written after it:
+        they will be written again, and distribution.jsonl should read as one run."""
         path = self.run_dir / "distribution.jsonl"
         self.jsonl.close()
+        self.prunes_written = 0
         if path.exists():
             kept = []
             for line in path.read_text().splitlines(keepends=True):
                 try:
                     if json.loads(line)["version"] <= self.core.version:
                         kept.append(line)
-                except (ValueError, KeyError):
+                except (ValueError, KeyError, TypeError):
                     break  # a line cut short by a kill ends what we keep
+            try:
+                self.prunes_written = len(parse(kept, path).prunes)
+            except LogError as exc:
+                raise ServiceError(f"cannot resume: {exc}") from None
             atomic_write_text(path, "".join(kept))
         self.jsonl = open(path, "a")
 
     # --- publishing ------------------------------------------------------------------------
     def publish_state(self) -> None:
+        """Publish the state and write it to distribution.jsonl, after the records of the prunes
+        it is the first to count; its recent designs are then drained (each is shown once)."""
         state = self.core.distribution_state()
         self.last_state = messages.encode("distribution", state)
+        self.core.take_recent()
         self.bus.put_bytes(self.bus.keys.distribution, self.last_state, droppable=True)
+        for record in self.core.prune_records(self.prunes_written):
+            self.jsonl.write(json.dumps(record) + "\n")
+            self.prunes_written += 1
         self.jsonl.write(json.dumps(state) + "\n")
         self.jsonl.flush()
 
@@ -218,6 +235,10 @@ class OptimiserService:
             event.query.reply(self.bus.keys.distribution, self.last_state)
         finally:
             event.query.drop()
+
+    def reply_prunes(self, event: Event) -> None:
+        """Every prune record so far: a monitor that joins mid-run has the history at once."""
+        self.bus.reply(event.query, "prune_history", {"prunes": self.core.prune_records()})
 
     def checkpoint(self) -> None:
         """At the start of an outer iteration: the latest, plus one per version for `follow`."""

@@ -1,10 +1,11 @@
 """The monitor's pure core: decoded bus events in, one JSON-able snapshot out.
 
 `MonitorState` takes what the Zenoh shell (or a replay of a run directory) hands it — decoded
-`distribution`, `metrics` and `round` messages and liveliness changes — and keeps only what a
-view needs: the latest distribution state (with 1σ/2σ ellipses of every component projected
-onto every pair of design parameters), a bounded window of recently sampled designs, the
-reward curve, the live services and the slots each worker holds. `snapshot()` returns plain
+`distribution`, `prune_history`, `metrics` and `round` messages and liveliness changes — and
+keeps only what a view needs: the latest distribution state (with 1σ/2σ ellipses of every
+component projected onto every pair of design parameters), every prune record (a state only
+counts them: the shell asks the optimiser for those it lacks), a bounded window of recently
+sampled designs, the reward curve, the live services and the slots each worker holds. `snapshot()` returns plain
 dicts, lists, numbers and strings, so the web page, the terminal view and tests all read the
 same thing. No network, no threads, no clock of its own (times are passed in).
 """
@@ -76,6 +77,7 @@ class MonitorState:
         self.seq = 0  # bumped on every change; views redraw when it moves
         self.dist: dict | None = None
         self._dist_key: tuple | None = None
+        self._prunes: dict[int, dict] = {}  # prune records by index
         self.designs: deque[dict] = deque(maxlen=MAX_DESIGNS)
         self.curve_step: list[int] = []
         self.curve_return: list[float] = []
@@ -102,8 +104,9 @@ class MonitorState:
             self.updated_at = now
 
     def apply_distribution(self, dist: dict, now: float | None = None) -> bool:
-        """A decoded `distribution` message (or a distribution.jsonl line). Older states than the
-        one shown are ignored, and so is the same state twice (a query reply equal to a put)."""
+        """A decoded `distribution` message (or a state of distribution.jsonl, common/distribution_log).
+        Older states than the one shown are ignored, and so is the same state twice (a query reply
+        equal to a put)."""
         key = state_key(dist)
         if self._dist_key is not None and (key < self._dist_key or (key == self._dist_key and dist == self.dist)):
             self.stale_states += key < self._dist_key
@@ -118,6 +121,28 @@ class MonitorState:
                                  "epoch": int(d.get("epoch", 0))})
         self._changed(now)
         return True
+
+    def apply_prunes(self, records: list[dict], now: float | None = None) -> bool:
+        """Prune records ({"index", "step", "pruned", "survivors", ...}: a prune_history reply, or
+        records of distribution.jsonl); those already held are ignored. True when one was new."""
+        new = [r for r in records if int(r["index"]) not in self._prunes]
+        for r in new:
+            self._prunes[int(r["index"])] = r
+        if new:
+            self._changed(now)
+        return bool(new)
+
+    @property
+    def prune_history(self) -> list[dict]:
+        """The prune records held, from the first up to the first one missing."""
+        out = []
+        while len(out) in self._prunes:
+            out.append(self._prunes[len(out)])
+        return out
+
+    def prunes_missing(self) -> bool:
+        """The latest state counts prunes whose records are not all held."""
+        return self.dist is not None and int(self.dist.get("n_prunes", 0)) > len(self.prune_history)
 
     def apply_metrics(self, msg: dict, now: float | None = None) -> bool:
         """A decoded `metrics` message {step, version, values}; repeated or older steps are ignored."""
@@ -292,6 +317,7 @@ class MonitorState:
                 "mean_return_100": self.metrics.get("mean_return_100"),
                 "n_components": len(components),
                 "n_live": sum(c["live"] for c in components),
+                "n_prunes": int(dist.get("n_prunes", 0)) if dist else 0,
             },
             "services": {"learner": self.services.get("learner"), "optimiser": self.services.get("optimiser")},
             "workers": [{"id": w, "slots": self.slots.get(w, 0)} for w in live_workers],
@@ -304,7 +330,7 @@ class MonitorState:
             "return_range": rng,
             "ranking": list(dist.get("ranking") or []) if dist else [],
             "final_design": self._final_design(),
-            "prune_events": list(dist.get("prune_events") or []) if dist else [],
+            "prune_events": self.prune_history,
             "postponed_prunes": list(dist.get("postponed_prunes") or []) if dist else [],
             "curve": {"step": list(self.curve_step), "mean_return_100": list(self.curve_return)},
             "metrics": dict(self.metrics),

@@ -2,7 +2,9 @@
 
 The readers here are shared with the live monitor (which back-fills the reward curve from a
 run directory's metrics.csv) and with `coaegis report`. A half-written last line (the run is
-still writing) is skipped, never fatal.
+still writing) is skipped, never fatal; any other line of distribution.jsonl that cannot be
+read raises `LogError` naming the file and the line (common/distribution_log.py, which reads
+every form of the file).
 """
 
 from __future__ import annotations
@@ -13,25 +15,19 @@ import time
 import tomllib
 from pathlib import Path
 
+from coaegis.common.distribution_log import FILE_NAME, PRUNE, DistributionLog, read_log
 from coaegis.services.monitor.core import MonitorState
 
 
+def read_distribution(run_dir: Path) -> DistributionLog:
+    """The run directory's distribution.jsonl: its states and prune records (empty without one)."""
+    return read_log(Path(run_dir) / FILE_NAME)
+
+
 def read_states(run_dir: Path) -> list[dict]:
-    """Every distribution state in distribution.jsonl, in file order."""
-    path = Path(run_dir) / "distribution.jsonl"
-    states = []
-    if not path.exists():
-        return states
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                states.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # the line being written right now
-    return states
+    """Every distribution state in distribution.jsonl, in file order (each counts its prunes,
+    `n_prunes`; the prunes themselves are read_distribution(run_dir).prunes)."""
+    return read_distribution(run_dir).states
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
@@ -65,12 +61,15 @@ def read_config(run_dir: Path) -> dict:
         return {}
 
 
-def timeline(states: list[dict], metrics: list[dict]) -> list[tuple[int, str, dict]]:
-    """Events (step, kind, message) in run order. The metrics of the update that reached step s
-    come before the distribution states the optimiser published at s (it answers the learner's
-    next allocation request, which follows the update)."""
+def timeline(log: DistributionLog | list[dict], metrics: list[dict]) -> list[tuple[int, str, dict]]:
+    """Events (step, kind, message) in run order, kind "metrics", "distribution" or "prune". The
+    metrics of the update that reached step s come before the distribution states and prune
+    records the optimiser wrote at s (it answers the learner's next allocation request, which
+    follows the update); those keep their file order. `log` may be a list of states alone."""
+    entries = log.entries if isinstance(log, DistributionLog) else [("state", s) for s in log]
     events = [(m["step"], 0, i, "metrics", m) for i, m in enumerate(metrics)]
-    events += [(int(s["step"]), 1, i, "distribution", s) for i, s in enumerate(states)]
+    events += [(int(r["step"]), 1, i, PRUNE if kind == PRUNE else "distribution", r)
+               for i, (kind, r) in enumerate(entries)]
     events.sort(key=lambda e: e[:3])
     return [(step, kind, msg) for step, _, _, kind, msg in events]
 
@@ -83,7 +82,7 @@ class ReplaySource:
         self.run_dir = Path(run_dir)
         if not (self.run_dir / "distribution.jsonl").exists():
             raise FileNotFoundError(f"{self.run_dir}: no distribution.jsonl (not a run directory?)")
-        self.events = timeline(read_states(self.run_dir), read_metrics(self.run_dir))
+        self.events = timeline(read_distribution(self.run_dir), read_metrics(self.run_dir))
         self.summary = read_summary(self.run_dir)
         config = read_config(self.run_dir)
         self.total_steps = config.get("total_steps") or (self.summary or {}).get("total_steps")
@@ -117,6 +116,8 @@ class ReplaySource:
             self.position += 1
             if kind == "metrics":
                 changed |= state.apply_metrics(msg)
+            elif kind == PRUNE:
+                changed |= state.apply_prunes([msg])
             else:
                 changed |= state.apply_distribution(msg)
         if self.done and self.summary is not None:

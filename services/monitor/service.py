@@ -7,7 +7,9 @@ What it declares on a run's bus, and nothing more (no publisher, no queryable, n
 * subscribers on `optimiser/distribution`, `learner/metrics` and `learner/round` (of the round
   message only the slot assignment is kept);
 * a query on `optimiser/distribution` when the run is chosen and whenever its optimiser's
-  token appears, so a monitor started mid-run shows the current state at once.
+  token appears, so a monitor started mid-run shows the current state at once;
+* a query on `optimiser/prunes` (every prune record so far) at the same times, and again while
+  the latest state counts prunes it has no record of: the states only count them.
 
 Zenoh's callbacks only copy payloads into the bus's bounded inbox (overflow is counted and
 dropped, never waited on); `poll` drains it on the caller's thread. The optimiser and the
@@ -92,6 +94,8 @@ class LiveSource:
         self.last_runs: list[str] = []
         self.next_check = 0.0
         self.queries = 0
+        self.prune_queries = 0
+        self.prunes_asked_at: float | None = None
 
     # --- set-up ----------------------------------------------------------------------------
     def new_state(self) -> MonitorState:
@@ -151,6 +155,7 @@ class LiveSource:
             for msg in read_metrics(self.run_dir):  # the reward curve so far; live metrics carry on from it
                 state.apply_metrics(msg)
         self.query_state()
+        self.query_prunes()
         state.set_note("")
         log.info("watching run %s", run)
 
@@ -164,6 +169,24 @@ class LiveSource:
 
         self.queries += 1
         bus.session.get(key, on_reply, timeout=5.0)
+
+    def query_prunes(self) -> None:
+        """Ask the optimiser for every prune record so far; the reply joins the inbox."""
+        bus, key = self.bus, self.bus.keys.prunes
+
+        def on_reply(reply) -> None:
+            if reply.ok is not None:
+                bus._enqueue(Event("msg", "prune_history", str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+
+        self.prune_queries += 1
+        self.prunes_asked_at = self.clock()
+        bus.session.get(key, on_reply, timeout=5.0)
+
+    def _ask_missing_prunes(self, state: MonitorState) -> None:
+        """A state counts prunes we hold no record of: ask, at most once a second (the reply
+        to the last question may still be on its way)."""
+        if state.prunes_missing() and (self.prunes_asked_at is None or self.clock() - self.prunes_asked_at >= 1.0):
+            self.query_prunes()
 
     # --- the loop --------------------------------------------------------------------------
     def poll(self, state: MonitorState) -> bool:
@@ -199,6 +222,7 @@ class LiveSource:
                 state.apply_live(role, event.alive, worker, now=wall)
                 if role == "optimiser" and event.alive:
                     self.query_state()  # a monitor that was waiting for the run gets the state at once
+                    self.query_prunes()
             return
         if self.run is None:
             return
@@ -207,6 +231,9 @@ class LiveSource:
             return
         if event.kind == "distribution":
             state.apply_distribution(msg, now=wall)
+            self._ask_missing_prunes(state)
+        elif event.kind == "prune_history":
+            state.apply_prunes(msg["prunes"], now=wall)
         elif event.kind == "metrics":
             state.apply_metrics(msg, now=wall)
         elif event.kind == "round":
@@ -227,6 +254,8 @@ class LiveSource:
 
     def _periodic(self, state: MonitorState) -> None:
         state.set_rejected(self.bus.rejection_counts())
+        if self.run is not None:
+            self._ask_missing_prunes(state)  # a reply lost, or the optimiser not up yet
         if self.run_dir is None:
             return
         if self.run is None and read_hub(self.run_dir) not in (None, self.hub):

@@ -43,14 +43,15 @@ def first_parting(a: RunData, b: RunData) -> tuple[int, int | None]:
 
 
 def _events(run: RunData) -> dict[int, dict]:
-    """The run's prune events (and postponed prunes) by step, from its last distribution record."""
+    """The run's prune events (its prune records) and postponed prunes (from its last
+    distribution state) by step."""
     if not run.states:
         return {}
     last = run.states[-1]
     out = {int(e["step"]): {"pruned": sorted(int(c) for c in e["pruned"]),
                              "survivors": sorted(int(c) for c in e["survivors"]),
                              "batches": e.get("batches"), "unresolved": len(e.get("unresolved") or [])}
-           for e in last.get("prune_events") or []}
+           for e in run.prunes}
     for e in last.get("postponed_prunes") or []:
         out.setdefault(int(e["step"]), {"postponed": True})
     return out

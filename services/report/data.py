@@ -1,4 +1,4 @@
-"""Load a run directory for the report: summary, configuration, metrics and distribution states."""
+"""Load a run directory for the report: summary, configuration, metrics, distribution states and prunes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coaegis.services.monitor.replay import read_config, read_metrics, read_states, read_summary
+from coaegis.common.distribution_log import LogError
+from coaegis.services.monitor.replay import read_config, read_distribution, read_metrics, read_summary
 
 
 class RunDirError(ValueError):
@@ -26,6 +27,7 @@ class RunData:
     summary: dict | None = None
     metrics: dict[str, np.ndarray] = field(default_factory=dict)
     states: list[dict] = field(default_factory=list)
+    prunes: list[dict] = field(default_factory=list)  # the prune records of distribution.jsonl, in order
 
     @property
     def label(self) -> str:
@@ -36,7 +38,7 @@ class RunData:
         return self.states[-1]["space"] if self.states else None
 
     def prune_steps(self) -> list[int]:
-        return sorted({int(e["step"]) for e in (self.states[-1].get("prune_events") or [])}) if self.states else []
+        return sorted({int(e["step"]) for e in self.prunes})
 
     @property
     def last_step(self) -> int:
@@ -50,7 +52,11 @@ def load_run(path: str | Path) -> RunData:
     summary = read_summary(path)
     config = read_config(path)
     rows = read_metrics(path)
-    states = read_states(path)
+    try:
+        log = read_distribution(path)
+    except LogError as exc:
+        raise RunDirError(str(exc)) from None
+    states = log.states
     if not rows and not states:
         raise RunDirError(f"{path}: no metrics.csv or distribution.jsonl (not a run directory?)")
     metrics: dict[str, np.ndarray] = {}
@@ -64,4 +70,4 @@ def load_run(path: str | Path) -> RunData:
     return RunData(path=path, run_id=s.get("run") or path.name, case=s.get("case") or config.get("case") or "?",
                    mode=mode, seed=s.get("seed", config.get("seed")),
                    total_steps=s.get("total_steps") or config.get("total_steps"), config=config, summary=summary,
-                   metrics=metrics, states=states)
+                   metrics=metrics, states=states, prunes=log.prunes)

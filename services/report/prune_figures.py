@@ -13,7 +13,7 @@ DECISION_MARKERS = {"best": "*", "survived": "o", "pruned": "x"}
 
 
 def prune_events_with_records(run: RunData) -> list[dict]:
-    return [e for e in (run.states[-1].get("prune_events") or []) if e.get("components")] if run.states else []
+    return [e for e in run.prunes if e.get("components")]
 
 
 def prune_figure(run: RunData) -> Figure:
