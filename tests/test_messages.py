@@ -68,6 +68,7 @@ def _build_samples() -> dict[str, dict]:
                                "returns": -rng.random(final["n_items"]) * 100,
                                "lengths": np.full(final["n_items"], 256, np.int32)})
     final_report = optimiser.finish_final_evaluation()
+    prune_history = {"prunes": _pruned_once(cfg, case).prune_records()}
 
     rpc = {"version": learner.version, "step": learner.step, "incarnation": learner.incarnation,
            "epoch": allocation["epoch"],
@@ -84,11 +85,25 @@ def _build_samples() -> dict[str, dict]:
         "finish_request": dict(rpc, version=3, step=96),
         "final_report": final_report,
         "distribution": optimiser.distribution_state(),
+        "prune_history": prune_history,
         "metrics": {"step": 32, "version": 1, "values": {"policy_loss": -0.012, "value_loss": 3.5,
                                                          "episodes": 4.0, "workers": 2}},
         "control": {"command": "stop", "reason": "run finished"},
         "crash": _crash_report(),
     }
+
+
+def _pruned_once(cfg, case) -> OptimiserCore:
+    """An optimiser past one prune (of its two components), its evaluation flown with made-up returns."""
+    core = OptimiserCore(cfg, case)
+    core.new_allocation(0)
+    request = core.start_evaluation(["w1"])
+    core.add_eval_result({"request": request["request"], "worker": "w1",
+                          "items": np.arange(request["n_items"], dtype=np.int32),
+                          "returns": -np.arange(request["n_items"], dtype=np.float64),
+                          "lengths": np.full(request["n_items"], case.episode_steps, np.int32)})
+    assert len(core.finish_prune_evaluation()) == 1
+    return core
 
 
 def _crash_report() -> dict:
@@ -533,6 +548,18 @@ MALFORMED = [
     C("distribution", with_final(design=[NAN, 0.5]), "non_finite", id="distribution-final-design-nan"),
     C("distribution", with_final(source="median"), "out_of_range", id="distribution-final-design-bad-source"),
     C("distribution", with_final(since_step=-1), "out_of_range", id="distribution-final-design-negative-step"),
+    C("distribution", put("n_prunes", -1), "out_of_range", id="distribution-negative-prune-count"),
+    C("distribution", put("n_prunes", [{"step": 0}]), "bad_type", id="distribution-prune-history-for-count"),
+    # prune_history
+    C("prune_history", put("prunes", {"0": {}}), "bad_type", id="prune_history-map"),
+    C("prune_history", lambda m: m["prunes"].append(3), "bad_type", id="prune_history-record-not-map"),
+    C("prune_history", lambda m: m["prunes"][0].update(kind="state"), "bad_type", id="prune_history-wrong-kind"),
+    C("prune_history", lambda m: m["prunes"][0].update(index=1), "out_of_range", id="prune_history-index-gap"),
+    C("prune_history", lambda m: m["prunes"].append(dict(m["prunes"][0])), "out_of_range",
+      id="prune_history-record-twice"),
+    C("prune_history", lambda m: m["prunes"][0].update(step=-1), "out_of_range", id="prune_history-negative-step"),
+    C("prune_history", lambda m: m["prunes"][0].update(pruned=["c1"]), "bad_type", id="prune_history-pruned-names"),
+    C("prune_history", lambda m: m["prunes"][0].pop("survivors"), "bad_type", id="prune_history-no-survivors"),
     # metrics
     C("metrics", lambda m: m["values"].update(loss="high"), "bad_type", id="metrics-value-str"),
     C("metrics", lambda m: m["values"].update(done=True), "bad_type", id="metrics-value-bool"),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from coaegis.common import messages
+from coaegis.common.distribution_log import prune_record
 from coaegis.services.monitor import core
 from coaegis.services.monitor.core import MonitorState, ellipse
 from coaegis.services.monitor.replay import ReplaySource, timeline
@@ -30,15 +31,21 @@ def component(cid: int, mean, cov, pruned_at=None) -> dict:
             "scale_tril": np.linalg.cholesky(cov).tolist(), "pruned_at": pruned_at}
 
 
-def distribution(step=0, epoch=0, phase="freeze", components=None, designs=(), prune_events=(), space=SPACE2,
+def distribution(step=0, epoch=0, phase="freeze", components=None, designs=(), n_prunes=0, space=SPACE2,
                  version=None, postponed_prunes=(), final_design=None) -> dict:
     """A distribution message as the monitor receives it: encoded and decoded like on the bus."""
     fields = {"step": step, "version": step // 2048 if version is None else version, "epoch": epoch, "phase": phase,
               "mode": "gmm", "space": space, "components": components or [], "ranking": [],
-              "prune_events": list(prune_events), "postponed_prunes": list(postponed_prunes),
+              "n_prunes": n_prunes, "postponed_prunes": list(postponed_prunes),
               "recent_designs": list(designs), "n_updates": epoch,
               **({"final_design": final_design} if final_design is not None else {})}
     return messages.decode("distribution", messages.encode("distribution", fields))
+
+
+def prune_history(events) -> list[dict]:
+    """The records of these prune events as a prune_history reply brings them, encoded and decoded."""
+    fields = {"prunes": [prune_record(i, e) for i, e in enumerate(events)]}
+    return messages.decode("prune_history", messages.encode("prune_history", fields))["prunes"]
 
 
 def four_components(pruned=()) -> list[dict]:
@@ -100,7 +107,10 @@ def test_components_prune_and_status():
     assert s["status"]["n_live"] == 4 and s["status"]["n_components"] == 4 and s["status"]["phase"] == "freeze"
     event = {"step": 4096, "version": 2, "pruned": [1, 2], "survivors": [0, 3], "eval_returns": {"0": -1.0}}
     state.apply_distribution(distribution(step=4096, epoch=2, phase="codesign",
-                                          components=four_components(pruned=(1, 2)), prune_events=[event]))
+                                          components=four_components(pruned=(1, 2)), n_prunes=1))
+    assert state.prunes_missing() and state.snapshot()["prune_events"] == []
+    assert state.apply_prunes(prune_history([event])) and not state.prunes_missing()
+    assert not state.apply_prunes(prune_history([event]))  # a second reply adds nothing
     s = state.snapshot()
     assert s["status"]["n_live"] == 2 and s["status"]["phase_label"] == "co-design"
     assert [c["pruned_at"] for c in s["components"]] == [None, 4096, 4096, None]
@@ -264,16 +274,14 @@ def test_tui_render_shows_the_state():
     state.apply_live("worker", True, "worker-000")
     state.apply_round(round_msg(4, {"worker-000": list(range(8))}))
     state.apply_metrics(metrics(8192, -321.5, sps=1500.0))
+    state.apply_prunes(prune_history([{"step": 4096, "version": 2, "pruned": [1], "survivors": [0, 2, 3],
+                                       "eval_returns": {},
+                                       "components": [{"id": 2, "mean": -10.0, "sem": 1.5, "diff_mean": 0.0,
+                                                       "diff_sem": None, "decision": "best"},
+                                                      {"id": 1, "mean": -30.25, "sem": 2.0, "diff_mean": -20.25,
+                                                       "diff_sem": 0.5, "decision": "pruned"}]}]))
     state.apply_distribution(distribution(step=8192, epoch=4, phase="codesign", components=four_components(pruned=(1,)),
-                                          prune_events=[{"step": 4096, "version": 2, "pruned": [1],
-                                                         "survivors": [0, 2, 3], "eval_returns": {},
-                                                         "components": [
-                                                             {"id": 2, "mean": -10.0, "sem": 1.5, "diff_mean": 0.0,
-                                                              "diff_sem": None, "decision": "best"},
-                                                             {"id": 1, "mean": -30.25, "sem": 2.0,
-                                                              "diff_mean": -20.25, "diff_sem": 0.5,
-                                                              "decision": "pruned"}]}],
-                                          designs=[{"design": [0.25, -0.5], "return": -12.0, "component": 0,
+                                          n_prunes=1, designs=[{"design": [0.25, -0.5], "return": -12.0, "component": 0,
                                                     "epoch": 4}],
                                           postponed_prunes=[{"step": 6144, "version": 3, "survival": {"0": 0.0},
                                                              "length_share": {"0": 0.25},
