@@ -8,6 +8,7 @@ import numpy as np
 from runs import coaegis, run_short
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
+from coaegis.common.distribution_log import read_log
 from coaegis.services.report.compare import compare_runs, render
 from coaegis.services.report.data import load_run
 from coaegis.services.report.evaluate import reevaluate
@@ -19,8 +20,7 @@ def metric_steps(run_dir):
 
 
 def prune_events(run_dir):
-    last = (run_dir / "distribution.jsonl").read_text().splitlines()[-1]
-    return {e["step"]: e for e in json.loads(last)["prune_events"]}
+    return {e["step"]: e for e in read_log(run_dir / "distribution.jsonl").prunes}
 
 
 def test_options_that_act_only_at_the_end_leave_every_update_identical(short_run, final_choice_run, tmp_path):
@@ -79,7 +79,7 @@ def test_final_phase_choose_trains_on_its_choice_from_the_last_prune_and_reports
     assert result["final"]["a"]["fixed_from_step"] == last_prune and result["final"]["b"]["fixed_from_step"] is None
     assert f"trained on alone from step {last_prune:,}" in render(result)
     # every episode trained on after the choice flew the chosen design
-    states = [json.loads(line) for line in (run_dir / "distribution.jsonl").read_text().splitlines()]
+    states = read_log(run_dir / "distribution.jsonl").states
     first_fixed = [st for st in states if st["step"] == last_prune][-1]["epoch"]
     chosen = [choice["design"][n] for n in states[-1]["space"]["names"]]
     after = [d["design"] for st in states for d in st["recent_designs"] if d["epoch"] >= first_fixed]
@@ -110,10 +110,11 @@ def test_an_edited_update_or_prune_is_found(short_run, tmp_path):
     assert result["same_decisions"]
 
     lines = (edited / "distribution.jsonl").read_text().splitlines()
-    last = json.loads(lines[-1])
-    event = last["prune_events"][-1]
+    at = max(i for i, line in enumerate(lines) if json.loads(line).get("kind") == "prune")  # the last prune
+    event = json.loads(lines[at])
     event["pruned"], event["survivors"] = event["survivors"][:1], event["pruned"] + event["survivors"][1:]
-    (edited / "distribution.jsonl").write_text("\n".join(lines[:-1] + [json.dumps(last)]) + "\n")
+    lines[at] = json.dumps(event)
+    (edited / "distribution.jsonl").write_text("\n".join(lines) + "\n")
     result = compare_runs(load_run(edited), load_run(ref_dir))
     assert not result["same_decisions"] and [p["same"] for p in result["prunes"]][-1] is False
     cli = coaegis("compare", str(edited), str(ref_dir))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from coaegis.common.cases import EVAL_STREAM, slot_seed
+from coaegis.common.distribution_log import read_log
 from coaegis.services.report.evaluate import episode_seeds, prepare, reevaluate
 
 
@@ -22,8 +23,7 @@ def test_reevaluation_on_the_optimisers_own_episodes_reproduces_its_final_score(
     """The final evaluation scored the best design on n_eval episodes seeded by (run seed, j,
     evaluation stream, evaluations before it); flying it again on those seeds gives its score."""
     run_dir, summary = short_run
-    states = [json.loads(line) for line in (run_dir / "distribution.jsonl").read_text().splitlines()]
-    prunes = len(states[-1]["prune_events"])
+    prunes = len(read_log(run_dir / "distribution.jsonl").prunes)
     assert prunes == 2  # the short study prunes twice, so the final evaluation is the third
     n_eval = 4
     seeds = [slot_seed(0, j, EVAL_STREAM, prunes) for j in range(n_eval)]

@@ -14,6 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 import coaegis.common.envs  # noqa: F401  (registers the env ids)
 from coaegis.common.cases import get_case
+from coaegis.common.distribution_log import read_log
 from coaegis.common.cases.glider import TERM_NAMES, GliderParams, ThermalGliderBatch
 from coaegis.common.cases.glider.lifting_line import rectangular_wing
 from coaegis.common.cases.glider.mission import FAILURE_PENALTY, WAYPOINT_REWARD
@@ -297,8 +298,8 @@ def test_coaegis_run_glider_finishes_over_zenoh(tmp_path):
     assert set(summary["best_design"]) == {"s_ref", "aspect_ratio"}
     space = get_case("glider").design_space
     assert space.contains(space.from_mapping(summary["best_design"]))
-    states = [json.loads(line) for line in open(run_dir / "distribution.jsonl")]
-    assert states[-1]["phase"] == "finished" and len(states[-1]["prune_events"]) >= 1
+    log = read_log(run_dir / "distribution.jsonl")
+    assert log.states[-1]["phase"] == "finished" and log.states[-1]["n_prunes"] == len(log.prunes) >= 1
     # The report flies the final policy with the best design and draws the flight path.
     out = tmp_path / "report"
     result = coaegis("report", str(run_dir), "--out", str(out), timeout=120)

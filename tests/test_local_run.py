@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from coaegis.common.distribution_log import read_log
 from runs import SHORT, VOLATILE, coaegis, run_short  # noqa: F401  (short_run comes from conftest)
 
 
@@ -70,14 +71,15 @@ def test_run_directory_holds_everything(short_run):
 
 def test_schedule_passes_freeze_updates_and_prunes(short_run):
     run_dir, summary = short_run
-    states = [json.loads(line) for line in open(run_dir / "distribution.jsonl")]
+    log = read_log(run_dir / "distribution.jsonl")
+    states = log.states
     live_counts = [sum(c["live"] for c in s["components"]) for s in states]
     assert live_counts[0] == 4 and live_counts[-1] < 4, live_counts
     assert states[0]["phase"] == "freeze" and "codesign" in {s["phase"] for s in states}
     assert "evaluating" in {s["phase"] for s in states} and states[-1]["phase"] == "finished"
     assert states[-1]["n_updates"] >= 3
-    events = states[-1]["prune_events"]
-    assert len(events) >= 1 and all(len(e["pruned"]) >= 1 for e in events)
+    events = log.prunes
+    assert states[-1]["n_prunes"] == len(events) >= 1 and all(len(e["pruned"]) >= 1 for e in events)
     assert len(summary["final_components"]) == live_counts[-1]
     # The mixture moved: some surviving mean differs from where LHS put it.
     first = {c["id"]: c["mean"] for c in states[0]["components"]}
@@ -260,9 +262,10 @@ def test_a_learner_that_fails_is_restarted_and_the_others_wait_for_it(short_run,
     assert strip_volatile(summary) == strip_volatile(reference)
 
 
-def kill_launcher_then_resume(run_dir: Path, *extra) -> dict:
+def kill_launcher_then_resume(run_dir: Path, *extra, before_resume=None) -> dict:
     """Start the short run, SIGKILL its launcher after five updates (its children die with it,
-    PDEATHSIG), then finish it with `coaegis run --resume`; the resumed summary."""
+    PDEATHSIG), then (after before_resume(run_dir), if given) finish it with `coaegis run
+    --resume`; the resumed summary."""
     proc = start_short_run(run_dir, 5, *extra)
     kids = children_of(proc.pid)
     proc.kill()
@@ -272,6 +275,8 @@ def kill_launcher_then_resume(run_dir: Path, *extra) -> dict:
         time.sleep(0.1)
     assert not [k for k in kids if alive(k)]
     assert not (run_dir / "summary.json").exists()
+    if before_resume is not None:
+        before_resume(run_dir)
     result = coaegis("run", "--resume", str(run_dir), "--workers", "2", "--no-progress")
     assert result.returncode == 0, result.stderr[-3000:]
     resumed = json.loads((run_dir / "summary.json").read_text())
@@ -283,6 +288,37 @@ def test_killed_launcher_then_run_resume_gives_the_uninterrupted_result(short_ru
     """SIGKILL the launcher: `coaegis run --resume` finishes the run with the uninterrupted run's numbers."""
     _, reference = short_run
     assert strip_volatile(kill_launcher_then_resume(tmp_path / "resumed")) == strip_volatile(reference)
+
+
+def as_prune_history_in_every_state(run_dir: Path) -> None:
+    """Rewrite distribution.jsonl in the form that carries the whole prune history in every state
+    and has no prune records."""
+    path, events, lines = run_dir / "distribution.jsonl", [], []
+    for line in path.read_text().splitlines():
+        record = json.loads(line)
+        if record.get("kind") == "prune":
+            events.append({k: v for k, v in record.items() if k not in ("kind", "index")})
+            continue
+        record.pop("n_prunes")
+        lines.append(json.dumps(dict(record, prune_events=list(events))))
+    assert events  # killed after five updates, the short run has pruned once
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_a_run_resumed_over_the_prune_history_in_every_state_reads_as_one_run(short_run, tmp_path):
+    """A run directory whose distribution.jsonl repeats the prune history in every state, resumed:
+    the run ends as the uninterrupted one, the prunes after the resume are written as records,
+    and the file reads back as the uninterrupted run's states and prunes."""
+    ref_dir, reference = short_run
+    run_dir = tmp_path / "resumed"
+    resumed = kill_launcher_then_resume(run_dir, before_resume=as_prune_history_in_every_state)
+    assert strip_volatile(resumed) == strip_volatile(reference)
+    text = (run_dir / "distribution.jsonl").read_text()
+    assert '"prune_events"' in text and '"kind": "prune"' in text  # both forms in one file
+    got, want = read_log(run_dir / "distribution.jsonl"), read_log(ref_dir / "distribution.jsonl")
+    canon = lambda x: json.dumps(x, sort_keys=True)  # noqa: E731
+    assert canon(got.prunes) == canon(want.prunes) and len(want.prunes) == 2
+    assert canon(got.states) == canon(want.states)
 
 
 def test_a_resumed_uniform_run_gives_the_uninterrupted_result(tmp_path):

@@ -29,6 +29,8 @@ import numpy as np
 import pytest
 from _browser import SKIP_BROWSER, network_urls, start_browser
 
+from coaegis.common.distribution_log import read_log
+
 # 8 slots x 256 steps a round, an outer iteration per round, warm start of one round, a prune every
 # second outer iteration: 4 components at the start, 2 after step 4096, 1 after step 8192. The run
 # goes on to 49152 so that monitors B and C, started once it is under way, have seconds to come up and
@@ -343,8 +345,8 @@ def test_dashboard_shows_components_prunes_and_the_step_counter(scenario):
     assert final["designs"] > 0 and max(o["workers"] for o in obs) == 2
     assert max(o["frames"] for o in obs) >= 3
     # the final phase: a star at the survivor's mean and a line naming it, from the last prune on
-    last = json.loads((sc.run_dir / "distribution.jsonl").read_text().splitlines()[-1])
-    prune_step = last["prune_events"][-1]["step"]
+    log = read_log(sc.run_dir / "distribution.jsonl")
+    last, prune_step = log.states[-1], log.prunes[-1]["step"]
     assert last["final_design"] == {"design": last["final_design"]["design"], "source": "mean",
                                     "since_step": prune_step}, last.get("final_design")
     (survivor,) = [c for c in last["components"] if c["live"]]

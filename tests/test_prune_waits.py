@@ -19,6 +19,8 @@ import pytest
 from _browser import SKIP_BROWSER, start_browser
 from runs import coaegis
 
+from coaegis.common.distribution_log import read_log
+
 NEEDED = 0.9
 RUN = ["run", "ppf", "--workers", "2", "--seed", "0", "--no-progress", "--total-steps", "32768",
        "--set", "n_env=8", "--set", "n_design=4", "--set", "n_inner=2", "--set", "n_freeze=1", "--set", "n_prune=1",
@@ -35,7 +37,9 @@ def run_dir(tmp_path_factory):
 
 
 def final_state(run_dir) -> dict:
-    return json.loads((run_dir / "distribution.jsonl").read_text().splitlines()[-1])
+    """The last distribution state, with the run's prune records as its prune_events."""
+    log = read_log(run_dir / "distribution.jsonl")
+    return dict(log.states[-1], prune_events=log.prunes)
 
 
 def test_prunes_wait_for_the_policy_and_each_decision_follows_the_rule(run_dir):
