@@ -11,6 +11,8 @@ import copy
 import json
 import shutil
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -27,7 +29,7 @@ from coaegis.services.design_optimiser.service import OptimiserService
 from coaegis.services.monitor.core import MonitorState
 from coaegis.services.monitor.replay import ReplaySource
 from coaegis.services.monitor.service import LiveSource
-from runs import coaegis
+from runs import SHORT, coaegis
 from test_cores import fly_synthetic, synthetic_return
 
 FIXTURE = Path(__file__).parent / "fixtures" / "smd_prunes"
@@ -337,6 +339,38 @@ def test_the_prunes_query_answers_every_record_so_far(optimiser):
         assert [r["index"] for r in reply["prunes"]] == [0, 1]
     finally:
         asker.close()
+
+
+def test_a_monitor_joining_a_run_mid_way_gets_its_prunes_through_the_runs_secure_hub(tmp_path):
+    """`coaegis run` (its hub closed, each role with its own credentials) and, once the first prune
+    is written, a monitor on --run-dir: it asks the optimiser and holds the prunes made before it came."""
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "coaegis.services.cli", "run", "smd", "--seed", "0", "--workers",
+                             "2", "--no-progress", "--run-dir", str(run_dir), *SHORT[:-2], "--total-steps", "49152"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    path, source = run_dir / "distribution.jsonl", None
+    try:
+        deadline = time.monotonic() + 120
+        while not (path.exists() and '"kind": "prune"' in path.read_text()):
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.monotonic() < deadline, "the run wrote no prune record"
+            time.sleep(0.05)
+        source = LiveSource(run_dir=run_dir)
+        state = source.new_state()
+        deadline = time.monotonic() + 30
+        while not state.prune_history:
+            assert proc.poll() is None, "the run ended before the monitor had the prunes"
+            assert time.monotonic() < deadline, f"the monitor holds no prune record ({state.note})"
+            source.poll(state)
+            time.sleep(0.05)
+        assert source.prune_queries >= 1 and source.bus.rejection_counts() == {}
+        held = state.prune_history
+        assert canon(held) == canon(read_log(path).prunes[:len(held)])
+    finally:
+        if source is not None:
+            source.close()
+        _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-2000:]
 
 
 # --- publishing is a command, the state a query ----------------------------------------------

@@ -227,8 +227,8 @@ def test_worker_cannot_answer_the_optimisers_queries(router, creds, session):
 
 
 def test_queries_reach_only_the_queryables_a_role_may_ask(router, creds, session):
-    """The learner's allocation query and the monitor's distribution query are answered by the
-    optimiser; the monitor's query of the optimiser's rpc keys never reaches it."""
+    """The learner's allocation query and the monitor's distribution and prunes queries are answered
+    by the optimiser; the monitor's query of the optimiser's rpc keys never reaches it."""
     optimiser = session(router, role(creds, "optimiser"))
     learner = session(router, role(creds, "learner"))
     monitor = session(router, role(creds, "monitor"))
@@ -239,7 +239,7 @@ def test_queries_reach_only_the_queryables_a_role_may_ask(router, creds, session
         query.reply(query.key_expr, b"answer")
 
     qs = [optimiser.declare_queryable(f"coaegis/{RUN}/optimiser/{k}", answer)
-          for k in ("rpc/allocation", "rpc/finish", "distribution")]
+          for k in ("rpc/allocation", "rpc/finish", "distribution", "prunes")]
     time.sleep(0.5)
 
     def ok_replies(s, key):
@@ -247,6 +247,8 @@ def test_queries_reach_only_the_queryables_a_role_may_ask(router, creds, session
 
     assert ok_replies(learner, f"coaegis/{RUN}/optimiser/rpc/allocation") == [b"answer"]
     assert ok_replies(monitor, f"coaegis/{RUN}/optimiser/distribution") == [b"answer"]
+    assert ok_replies(monitor, f"coaegis/{RUN}/optimiser/prunes") == [b"answer"]
+    assert ok_replies(learner, f"coaegis/{RUN}/optimiser/prunes") == []
     assert ok_replies(monitor, f"coaegis/{RUN}/optimiser/rpc/finish") == []
     assert f"coaegis/{RUN}/optimiser/rpc/finish" not in asked
     for q in qs:

@@ -3,10 +3,10 @@
 It answers the learner's allocation queries (first finishing the outer iteration: updating
 the mixture on the complete episodes the learner reports, evaluating and pruning when due),
 publishes the allocation and the full distribution state after every change, answers queries
-for that state, and for every prune record so far, so a late subscriber needs no history, and
+for that state and for every prune record so far, so a late subscriber needs no history, and
 appends every published state to distribution.jsonl, each new prune's record once before it
-(common/distribution_log.py). It checkpoints at the start of every outer iteration and keeps the last
-few, so a learner resumed from an older checkpoint can be followed back exactly.
+(common/distribution_log.py). It checkpoints at the start of every outer iteration and keeps
+the last few, so a learner resumed from an older checkpoint can be followed back exactly.
 """
 
 from __future__ import annotations
