@@ -307,9 +307,12 @@ def test_a_monitor_that_joins_mid_run_gets_the_whole_prune_history_by_query(opti
         pump(optimiser, source, state, lambda: len(state.snapshot()["prune_events"]) == 1, "the first prune's record")
         assert source.prune_queries >= 1 and not state.prunes_missing()
         assert canon(state.prune_history) == canon(optimiser.core.prune_records())
-        # the next prune reaches the monitor as a count in the state; it asks for the record
-        asked = source.prune_queries
+        # the next prune reaches the monitor as a count in the state; it asks for the record (the
+        # questions asked so far are answered first, so that none of them brings it)
         pump(optimiser, source, state, lambda: state.dist is not None and state.dist["n_prunes"] == 1, "the state")
+        settle = time.monotonic() + 1.5
+        pump(optimiser, source, state, lambda: time.monotonic() > settle, "the questions asked to be answered")
+        asked = source.prune_queries
         advance_until(optimiser, 2, version)
         pump(optimiser, source, state, lambda: len(state.snapshot()["prune_events"]) == 2, "the second prune's record")
         assert source.prune_queries > asked
