@@ -7,7 +7,8 @@ component projected onto every pair of design parameters), every prune record (a
 counts them: the shell asks the optimiser for those it lacks), a bounded window of recently
 sampled designs, the reward curve, the live services and the slots each worker holds.
 `snapshot()` returns plain dicts, lists, numbers and strings, so the web page, the terminal
-view and tests all read the same thing. No network, no threads, no clock of its own (times are passed in).
+view and tests all read the same thing. No network, no threads, no clock of its own (times
+are passed in).
 """
 
 from __future__ import annotations
