@@ -532,6 +532,20 @@ def _final_design(m: dict, n_params: int) -> dict:
             "since_step": _int(final, "since_step")}
 
 
+def distribution(*, step: int, version: int, epoch: int, phase: str, mode: str, space: dict,
+                 components: list[dict], ranking: list[dict], n_prunes: int, postponed_prunes: list[dict],
+                 recent_designs: list[dict], n_updates: int, final_design: dict | None = None) -> dict:
+    """The design optimiser's state of the design distribution at environment step `step`:
+    `space` its names, bounds and units; `components` each with id, live, mean, cov, scale_tril
+    (physical units) and pruned_at; `ranking` the last evaluation's components by return;
+    `n_prunes` the prunes so far (their records answer a prunes query); `recent_designs` the
+    designs and returns observed since the last state; `final_design` once one is chosen."""
+    return {"step": step, "version": version, "epoch": epoch, "phase": phase, "mode": mode, "space": space,
+            "components": components, "ranking": ranking, "n_prunes": n_prunes,
+            "postponed_prunes": postponed_prunes, "recent_designs": recent_designs, "n_updates": n_updates,
+            **({"final_design": final_design} if final_design is not None else {})}
+
+
 def _decode_distribution(m: dict) -> dict:
     comps = _list(m, "components", 10_000)
     for c in comps:
@@ -553,12 +567,38 @@ def _decode_distribution(m: dict) -> dict:
         "space": space,
         "components": comps,
         "ranking": _list(m, "ranking"),
-        "prune_events": _list(m, "prune_events"),
+        "n_prunes": _int(m, "n_prunes"),  # the records themselves: a prune_history query
         "postponed_prunes": _list(m, "postponed_prunes"),
         "recent_designs": _list(m, "recent_designs"),
         "n_updates": _int(m, "n_updates"),
         **final,
     }
+
+
+def _prune_record(r: Any, index: int) -> dict:
+    """One prune record as distribution.jsonl holds it: {"kind": "prune", "index", "step",
+    "version", "pruned", "survivors", ...the rest of the prune event}."""
+    if not isinstance(r, dict) or r.get("kind") != "prune":
+        raise MessageError("bad_type", f"prunes[{index}]: expected a prune record")
+    if _int(r, "index") != index:
+        raise MessageError("out_of_range", f"prunes[{index}]: index {r['index']}, the records go 0, 1, 2, ...")
+    _int(r, "step"), _int(r, "version")
+    for field in ("pruned", "survivors"):
+        ids = _list(r, field, 10_000)
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in ids):
+            raise MessageError("bad_type", f"prunes[{index}].{field}: expected component ids")
+    return r
+
+
+def _decode_prune_history(m: dict) -> dict:
+    """The optimiser's answer to a prunes query: every prune record so far, in index order."""
+    return {"prunes": [_prune_record(r, i) for i, r in enumerate(_list(m, "prunes", 10_000))]}
+
+
+def prune_history(*, prunes: list[dict]) -> dict:
+    """The optimiser's answer to a prunes query: every prune record so far, in index order (the
+    records distribution.jsonl holds, `{"kind": "prune", "index": i, ...}`)."""
+    return {"prunes": prunes}
 
 
 def metrics(*, step: int, version: int, values: dict) -> dict:
@@ -613,6 +653,7 @@ DECODERS: dict[str, Callable[[dict], dict]] = {
     "finish_request": _decode_finish_request,
     "final_report": _decode_final_report,
     "distribution": _decode_distribution,
+    "prune_history": _decode_prune_history,
     "metrics": _decode_metrics,
     "control": _decode_control,
     "crash": _decode_crash,
@@ -630,11 +671,13 @@ CONSTRUCTORS: dict[str, Callable[..., dict]] = {
     "allocation_request": allocation_request,
     "finish_request": finish_request,
     "final_report": final_report,
+    "distribution": distribution,
+    "prune_history": prune_history,
     "metrics": metrics,
     "control": control,
     "crash": crash,
 }
-"""Every kind but the distribution state, which the design optimiser's records make."""
+"""One constructor per message kind (DECODERS holds the same kinds)."""
 
 
 def _to_wire(value: Any) -> Any:

@@ -26,7 +26,7 @@ SETTINGS = range(12)  # random settings per kind
 # the arrays, and the decoders drop them once they have checked the arrays.
 DERIVED = {"fragment": {"n_steps", "n_slots", "obs_dim", "act_dim", "design_dim"}, "allocation": {"n_env"},
            "eval_request": {"n_items"}, "eval_result": {"n_items"}}
-OPTIONAL = {"final_report": {"candidates", "pruned_candidates", "choice"}}  # omitted when not given
+OPTIONAL = {"final_report": {"candidates", "pruned_candidates", "choice"}, "distribution": {"final_design"}}  # omitted when not given
 KEYWORDS = {"return_": "return"}  # arguments named for a field that is a Python keyword
 
 # msgpack keeps a map's order: the order each kind goes on the wire in
@@ -45,6 +45,9 @@ WIRE_ORDER = {
                            "episode_returns", "episode_lengths"],
     "final_report": ["components", "best_design", "best_eval_return", "eval_steps", "candidates",
                      "pruned_candidates", "choice"],
+    "distribution": ["step", "version", "epoch", "phase", "mode", "space", "components", "ranking", "n_prunes",
+                     "postponed_prunes", "recent_designs", "n_updates", "final_design"],
+    "prune_history": ["prunes"],
     "metrics": ["step", "version", "values"],
     "control": ["command", "reason"],
     "crash": ["worker", "signature", "traceback"],
@@ -145,6 +148,22 @@ def arguments(kind: str, seed: int) -> dict:
                 "choice": {"step": 184_320, "version": 90, "component": 3, "design": _design(prng),
                            "eval_return": -12.5, "episodes": 3,
                            "candidates": [{"design": _design(prng), "eval_return": -14.0, "mean": True}]}}
+    if kind == "distribution":
+        final = {"final_design": {"design": [0.86, -0.39], "source": "mean" if seed % 2 else "chosen",
+                                  "since_step": 184_320}}
+        return {"step": int(rng.integers(0, 10**7)), "version": int(rng.integers(0, 500)), "epoch": seed,
+                "phase": "final" if seed % 2 else "finished", "mode": "gmm",
+                "space": {"names": ["k", "c"], "lower": [-1.0, -1.0], "upper": [1.0, 1.0], "units": ["N/m", "N s/m"]},
+                "components": [{"id": i, "live": i < 2, "mean": [float(x) for x in rng.uniform(-1, 1, 2)],
+                                "cov": [[0.04, 0.0], [0.0, 0.04]], "scale_tril": [[0.2, 0.0], [0.0, 0.2]],
+                                "pruned_at": None if i < 2 else 61_440} for i in range(1 + seed % 4)],
+                "ranking": [{"component": 0, "eval_return": -285.3}], "n_prunes": seed % 3,
+                "postponed_prunes": [], "recent_designs": [{"design": [0.1, 0.2], "return": -300.0}],
+                "n_updates": seed, **final}
+    if kind == "prune_history":
+        return {"prunes": [{"kind": "prune", "index": i, "step": 61_440 * (i + 1), "version": 15 * (i + 1),
+                            "pruned": [int(c) for c in _ids(rng, 2, 8)], "survivors": [int(c) for c in _ids(rng, 2, 8)],
+                            "eval_returns": {"0": -462.2}} for i in range(seed % 4)]}
     if kind == "metrics":
         return {"step": int(rng.integers(0, 10**7)), "version": int(rng.integers(0, 500)),
                 "values": {"policy_loss": float(rng.normal()), "episodes": 4.0, "workers": 2,
@@ -157,8 +176,8 @@ def arguments(kind: str, seed: int) -> dict:
     raise AssertionError(f"no arguments for {kind}")
 
 
-def test_every_kind_but_the_distribution_state_has_a_constructor():
-    assert set(CONSTRUCTORS) == set(DECODERS) - {"distribution"}
+def test_every_kind_has_a_constructor():
+    assert set(CONSTRUCTORS) == set(DECODERS)
 
 
 def fields_of(kind: str) -> set[str]:

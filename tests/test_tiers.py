@@ -27,6 +27,7 @@ PROCESS_FIXTURES = {
     "study",  # test_report.py
     "sites",  # test_example_case.py: pip installs
     "results",  # test_example_env.py
+    "optimiser",  # test_distribution_log.py: an optimiser service on a Zenoh session
 }
 
 SAMPLE = '''
