@@ -26,7 +26,8 @@ SETTINGS = range(12)  # random settings per kind
 # the arrays, and the decoders drop them once they have checked the arrays.
 DERIVED = {"fragment": {"n_steps", "n_slots", "obs_dim", "act_dim", "design_dim"}, "allocation": {"n_env"},
            "eval_request": {"n_items"}, "eval_result": {"n_items"}}
-OPTIONAL = {"final_report": {"candidates", "pruned_candidates", "choice"}, "distribution": {"final_design"}}  # omitted when not given
+OPTIONAL = {"final_report": {"candidates", "pruned_candidates", "choice"},
+            "distribution": {"final_design"}}  # omitted when not given
 KEYWORDS = {"return_": "return"}  # arguments named for a field that is a Python keyword
 
 # msgpack keeps a map's order: the order each kind goes on the wire in
