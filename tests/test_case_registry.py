@@ -17,6 +17,7 @@ import pytest
 
 from coaegis.common.cases import available_cases, case_origins, get_case
 from coaegis.common.config import ConfigError, build_config
+from coaegis.services.case_hooks import has_analysis, has_report_figures
 
 PLUGIN = '''
 import dataclasses
@@ -70,11 +71,14 @@ def test_the_built_ins_are_registered_in_code_with_their_presets():
     assert build_config("glider").transport.learner_threads == 2 and build_config("ppf").algorithm.total_steps == 600_000
     assert get_case("smd").ppo_preset == {"anneal_lr": False} and build_config("smd").ppo.anneal_lr is False
     assert get_case("glider").ppo_preset == {"anneal_lr": False} and get_case("ppf").ppo_preset == {}
-    assert get_case("glider").named_designs["feather"] and get_case("ppf").analysis and not get_case("smd").analysis
+    assert get_case("glider").named_designs["feather"]
+    assert has_analysis(get_case("ppf")) and has_analysis(get_case("glider")) and not has_analysis(get_case("smd"))
+    assert has_report_figures(get_case("glider")) and not has_report_figures(get_case("smd"))
     with pytest.raises(ConfigError, match="unknown case 'nope'"):
         build_config("nope")
 
 
+@pytest.mark.integration
 def test_coaegis_cases_lists_plugins_with_their_origin_and_errors(plugin_env):
     result = coaegis("cases", "--json", env=plugin_env)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -90,6 +94,7 @@ def test_coaegis_cases_lists_plugins_with_their_origin_and_errors(plugin_env):
     assert "| demo | plugin coaegis-demo-case 0.3 | a spring-mass-damper from a plugin |" in table.stdout
 
 
+@pytest.mark.integration
 def test_a_plugin_that_fails_to_import_is_refused_naming_it(plugin_env, tmp_path):
     result = coaegis("run", "broken", "--run-dir", str(tmp_path / "r"), env=plugin_env)
     assert result.returncode == 2
@@ -100,6 +105,7 @@ def test_a_plugin_that_fails_to_import_is_refused_naming_it(plugin_env, tmp_path
     assert unknown.returncode == 2 and "unknown case 'nope'" in unknown.stderr
 
 
+@pytest.mark.integration
 def test_a_plugin_case_runs_end_to_end_on_its_own_preset(plugin_env, tmp_path):
     run_dir = tmp_path / "demo"
     result = coaegis("run", "demo", "--workers", "1", "--run-dir", str(run_dir), "--no-progress", env=plugin_env,

@@ -14,6 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 import coaegis.common.envs  # noqa: F401  (registers the env ids)
 from coaegis.common.cases import get_case
+from coaegis.common.distribution_log import read_log
 from coaegis.common.cases.glider import TERM_NAMES, GliderParams, ThermalGliderBatch
 from coaegis.common.cases.glider.lifting_line import rectangular_wing
 from coaegis.common.cases.glider.mission import FAILURE_PENALTY, WAYPOINT_REWARD
@@ -31,6 +32,7 @@ def _batch(designs, params, seeds=None):
     return b
 
 
+@pytest.mark.integration
 def test_trimmed_glide_settles_at_the_wing_polars_glide_ratio():
     # Started near the trim speed so the lightly damped phugoid dies out within the run.
     p = GliderParams(mission_time=1000.0, start_altitude=2000.0, start_airspeed=8.0, **STILL)
@@ -50,6 +52,7 @@ def test_trimmed_glide_settles_at_the_wing_polars_glide_ratio():
     assert 1 / math.tan(gamma) == pytest.approx(cl / (p.aerofoil.linear_cd(cl) + induced), rel=1e-2)
 
 
+@pytest.mark.integration
 def test_a_thermal_core_climbs_a_circling_glider():
     # One wide updraft on a large field, centred on the start; the same circling glider with
     # the updraft switched off is the reference. In air rising at w the glider's motion relative
@@ -78,6 +81,7 @@ def test_a_thermal_core_climbs_a_circling_glider():
     assert climb - glide == pytest.approx(lift, rel=0.05)
 
 
+@pytest.mark.integration
 def test_design_space_is_stable_at_rest_in_a_glide_and_under_random_commands():
     s, ar = np.meshgrid(np.linspace(0.04, 0.3, 4), np.linspace(4, 24, 4))
     designs = np.c_[s.ravel(), ar.ravel()]
@@ -240,7 +244,9 @@ _RENDER = """
 import os, sys
 if sys.argv[1] == "mujoco-first":
     import mujoco  # settles on GLFW: no MUJOCO_GL, no display
+before = dict(os.environ)
 import numpy as np, gymnasium as gym, coaegis
+assert dict(os.environ) == before, "importing coaegis changed the environment"
 env = gym.make("coaegis/ThermalGlider-v0", render_mode="rgb_array")
 env.reset(seed=0, options={"design": "feather"})
 try:
@@ -252,17 +258,19 @@ print("OK", os.environ.get("MUJOCO_GL"), float(frame.std()))
 """
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("order", ["package-first", "mujoco-first"])
 def test_rgb_array_renders_on_a_headless_machine_with_no_variables_set(order):
-    """As an outside user runs it: no MUJOCO_GL, no display. Imported first, coaegis picks
-    EGL before mujoco loads (Mesa's EGL: CI installs it with chromium's dependencies); imported
-    after mujoco, the env gives the renderer an EGL context itself. A real frame comes back."""
+    """As an outside user runs it: no MUJOCO_GL, no display. Importing coaegis changes no
+    environment variable, whichever of coaegis and mujoco comes first; the env gives its renderer
+    an EGL context itself (Mesa's EGL: CI installs it with chromium's dependencies). A real frame
+    comes back."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY",
                                                               "WAYLAND_DISPLAY")}
     out = subprocess.run([sys.executable, "-c", _RENDER, order], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     words = out.stdout.split()
-    assert words[1] == ("egl" if order == "package-first" else "None")  # only set where mujoco was not loaded
+    assert words[1] == "None"  # MUJOCO_GL is left as the user had it
     assert float(words[-1]) > 5.0  # not a blank image
     check = ("import gymnasium as gym, coaegis\nfrom gymnasium.utils.env_checker import check_env\n"
              "check_env(gym.make('coaegis/ThermalGlider-v0', render_mode='rgb_array').unwrapped)\nprint('checked')")
@@ -271,6 +279,7 @@ def test_rgb_array_renders_on_a_headless_machine_with_no_variables_set(order):
         assert out.returncode == 0 and "checked" in out.stdout, out.stdout + out.stderr[-3000:]
 
 
+@pytest.mark.integration
 def test_a_users_own_gl_choice_is_kept_and_its_failure_says_what_to_do():
     env = {k: v for k, v in os.environ.items() if k not in ("PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")}
     out = subprocess.run([sys.executable, "-c", _RENDER, "package-first"], env={**env, "MUJOCO_GL": "glfw"},
@@ -278,6 +287,7 @@ def test_a_users_own_gl_choice_is_kept_and_its_failure_says_what_to_do():
     assert out.returncode == 3 and "MUJOCO_GL=egl" in out.stdout and "libegl1" in out.stdout, out.stdout + out.stderr
 
 
+@pytest.mark.integration
 @pytest.mark.timeout(600)  # its waits: the run 300 s, the report 120 s, the flight; each names what it waited for
 def test_coaegis_run_glider_finishes_over_zenoh(tmp_path):
     """A shortened co-design run of the glider case through the real processes and topics:
@@ -298,8 +308,8 @@ def test_coaegis_run_glider_finishes_over_zenoh(tmp_path):
     assert set(summary["best_design"]) == {"s_ref", "aspect_ratio"}
     space = get_case("glider").design_space
     assert space.contains(space.from_mapping(summary["best_design"]))
-    states = [json.loads(line) for line in open(run_dir / "distribution.jsonl")]
-    assert states[-1]["phase"] == "finished" and len(states[-1]["prune_events"]) >= 1
+    log = read_log(run_dir / "distribution.jsonl")
+    assert log.states[-1]["phase"] == "finished" and log.states[-1]["n_prunes"] == len(log.prunes) >= 1
     # The report flies the final policy with the best design and draws the flight path.
     out = tmp_path / "report"
     result = coaegis("report", str(run_dir), "--out", str(out), timeout=120)

@@ -1,4 +1,4 @@
-"""A forged learner cannot steer a worker (issue 18, protocol level): a worker follows only the
+"""A forged learner cannot steer a worker (the protocol level): a worker follows only the
 learner incarnation whose liveliness token is up, holds what overtook its learner's token, counts
 and refuses a message of any other incarnation or of a version behind the one it follows, and
 with two learner tokens follows neither and gives up; a learner that sees another learner's token
@@ -21,6 +21,8 @@ from coaegis.services.learner import service as learner_service
 from coaegis.services.learner.core import LearnerCore
 from coaegis.services.rollout_worker.service import WorkerService
 from coaegis.services.runtime import ServiceError
+
+pytestmark = pytest.mark.integration
 
 WAIT_S = 10.0
 
