@@ -159,28 +159,26 @@ class LiveSource:
         state.set_note("")
         log.info("watching run %s", run)
 
-    def query_state(self) -> None:
-        """Ask the optimiser for its last state; the reply joins the inbox like any put."""
-        bus, key = self.bus, self.bus.keys.distribution
+    def _ask(self, key: str, kind: str) -> None:
+        """Query `key`; its reply joins the inbox as a message of `kind`, like any put."""
+        bus = self.bus
 
         def on_reply(reply) -> None:
             if reply.ok is not None:
-                bus._enqueue(Event("msg", "distribution", str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                bus._enqueue(Event("msg", kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
 
-        self.queries += 1
         bus.session.get(key, on_reply, timeout=5.0)
+
+    def query_state(self) -> None:
+        """Ask the optimiser for its last state."""
+        self.queries += 1
+        self._ask(self.bus.keys.distribution, "distribution")
 
     def query_prunes(self) -> None:
-        """Ask the optimiser for every prune record so far; the reply joins the inbox."""
-        bus, key = self.bus, self.bus.keys.prunes
-
-        def on_reply(reply) -> None:
-            if reply.ok is not None:
-                bus._enqueue(Event("msg", "prune_history", str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
-
+        """Ask the optimiser for every prune record so far."""
         self.prune_queries += 1
         self.prunes_asked_at = self.clock()
-        bus.session.get(key, on_reply, timeout=5.0)
+        self._ask(self.bus.keys.prunes, "prune_history")
 
     def _ask_missing_prunes(self, state: MonitorState) -> None:
         """A state counts prunes we hold no record of: ask, at most once a second (the reply
