@@ -91,7 +91,6 @@ def evaluate(act, seeds: list[int]) -> tuple[float, float]:
 
 def evaluate_coaegis(run_dir: Path, total_steps: int, seed: int) -> dict:
     """Both evaluations of the final learner checkpoint, or NaN (with a note) when there is none."""
-    import torch
 
     from coaegis.common.cases.smd import SMD_DESIGN_SPACE
     from coaegis.common.config import config_from_dict
@@ -101,7 +100,9 @@ def evaluate_coaegis(run_dir: Path, total_steps: int, seed: int) -> dict:
     if not path.exists():
         return {"eval_mean": float("nan"), "eval_std": float("nan"), "eval8_mean": float("nan"),
                 "note": "no checkpoints/learner.pt written"}
-    state = torch.load(path, weights_only=False)
+    from coaegis.common import checkpoint
+
+    state = checkpoint.load(path, "learner")
     if int(state["step"]) != total_steps:
         return {"eval_mean": float("nan"), "eval_std": float("nan"), "eval8_mean": float("nan"),
                 "note": f"checkpoints/learner.pt is from step {state['step']:,}, not the final {total_steps:,}"}

@@ -27,8 +27,3 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
-
-def atomic_torch_save(obj: object, path: str | Path) -> None:
-    import torch
-
-    atomic_write(path, lambda f: torch.save(obj, f))

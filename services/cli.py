@@ -20,6 +20,8 @@ SERVICES = {
     "study": ("coaegis.services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
     "sweep": ("coaegis.services.sweep.cli", "train a fixed design at every grid point: the design space's ground truth"),
     "analyse": ("coaegis.services.analysis_cli", "a design's physics (ppf: critical speeds; glider: glide, roll, wing modes)"),
+    "convert-checkpoints": ("coaegis.services.convert_checkpoints",
+                            "convert a trusted run's pickled checkpoints (older coaegis) to the data-only format"),
     "cases": ("coaegis.services.cases_cli", "the cases this installation can run, built in or from plugins"),
     "router": ("coaegis.services.router.cli", "run a Zenoh router for a multi-machine cluster"),
     "certs": ("coaegis.services.router.certs", "generate a development CA, per-role certificates and passwords"),
@@ -152,6 +154,13 @@ def resume_run(args: argparse.Namespace) -> int:
         return 2
     if (run_dir / "summary.json").exists():
         print(f"error: --resume {run_dir}: the run has already finished (summary.json exists)", file=sys.stderr)
+        return 2
+    from coaegis.common import checkpoint
+
+    try:  # before any process starts: nothing trains on a checkpoint that is not read
+        checkpoint.check_run_dir(run_dir)
+    except checkpoint.CheckpointError as exc:
+        print(f"error: --resume {run_dir}: {exc}", file=sys.stderr)
         return 2
     from coaegis.services.launcher.local import run_local
 

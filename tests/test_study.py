@@ -433,13 +433,15 @@ def assert_trained_alike(dirs: list[Path]) -> None:
     whose every update logged the same losses and episodes."""
     import torch
 
+    from coaegis.common import checkpoint
+
     def tensors(state, prefix=""):
         for k, v in state.items():
             if isinstance(v, torch.Tensor):
                 yield f"{prefix}{k}", v
             elif isinstance(v, dict):
                 yield from tensors(v, f"{prefix}{k}.")
-    a, b = (dict(tensors(torch.load(d / "checkpoints" / "learner.pt", weights_only=False))) for d in dirs)
+    a, b = (dict(tensors(checkpoint.load(d / "checkpoints" / "learner.pt", "learner"))) for d in dirs)
     assert a and a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     rows = [(d / "metrics.csv").read_text().splitlines() for d in dirs]
     header = rows[0][0].split(",")

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import torch
 
-from coaegis.common import messages
-from coaegis.common.atomic_io import atomic_torch_save, atomic_write_text
+from coaegis.common import checkpoint, messages
+from coaegis.common.atomic_io import atomic_write_text
 from coaegis.common.config import ConfigError, RunConfig
 from coaegis.common.distribution_log import LogError, parse
 from coaegis.services.bus import Bus, Event
 from coaegis.services.design_optimiser.core import OptimiserCore
 from coaegis.services.runtime import (
-    ServiceError, StopFlag, load_config, open_bus, pump_until, service_arguments, setup_logging,
+    EXIT_FATAL, FatalError, ServiceError, StopFlag, load_config, open_bus, pump_until, service_arguments, setup_logging,
 )
 
 log = logging.getLogger("coaegis.optimiser")
@@ -42,7 +42,7 @@ class OptimiserService:
         self.prunes_written = 0  # prune records distribution.jsonl holds
         latest = self.checkpoints / "optimiser.pt"
         if resume and latest.exists():
-            self.core.load_state_dict(torch.load(latest, weights_only=False))
+            self.core.load_state_dict(self.read_checkpoint(latest))
             self.trim_history()
             log.info("resumed at version %d (epoch %d)", self.core.version, self.core.epoch)
         self.workers: set[str] = set()
@@ -118,7 +118,7 @@ class OptimiserService:
             if not path.exists():
                 raise ServiceError(f"the learner asks for version {req['version']} but the optimiser is at "
                                    f"{core.version} and has no checkpoint of that version")
-            core.load_state_dict(torch.load(path, weights_only=False))
+            core.load_state_dict(self.read_checkpoint(path))
             self.trim_history()
             log.info("followed the learner back to version %d", req["version"])
 
@@ -245,11 +245,18 @@ class OptimiserService:
     def checkpoint(self) -> None:
         """At the start of an outer iteration: the latest, plus one per version for `follow`."""
         state = self.core.state_dict()
-        atomic_torch_save(state, self.checkpoints / f"optimiser-v{self.core.version:08d}.pt")
-        atomic_torch_save(state, self.checkpoints / "optimiser.pt")
+        checkpoint.save(self.checkpoints / f"optimiser-v{self.core.version:08d}.pt", "optimiser", state)
+        checkpoint.save(self.checkpoints / "optimiser.pt", "optimiser", state)
         keep = max(self.config.transport.checkpoint_every // self.config.algorithm.n_inner + 3, 4)
         for old in sorted(self.checkpoints.glob("optimiser-v*.pt"))[:-keep]:
             old.unlink(missing_ok=True)
+
+    @staticmethod
+    def read_checkpoint(path: Path) -> dict:
+        try:
+            return checkpoint.load(path, "optimiser")
+        except checkpoint.CheckpointError as exc:
+            raise FatalError(f"cannot resume: {exc}") from None  # a restart would read the same file
 
     def run(self) -> int:
         while self.exit_code is None:
@@ -283,12 +290,13 @@ def main(argv: list[str] | None = None) -> None:
         try:
             service = OptimiserService(config, bus, Path(args.run_dir), resume=args.resume)
         except ServiceError as exc:
-            sys.exit(f"error: {exc}")
+            log.error("%s", exc)
+            sys.exit(EXIT_FATAL if isinstance(exc, FatalError) else 1)
         try:
             code = service.run()
         except ServiceError as exc:
             log.error("%s", exc)
-            code = 1
+            code = EXIT_FATAL if isinstance(exc, FatalError) else 1
         finally:
             service.close()
     sys.exit(code)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from coaegis.common import messages
-from coaegis.common.atomic_io import atomic_torch_save
+from coaegis.common import checkpoint
 from coaegis.common.cases import CaseSpec
 from coaegis.common.config import RunConfig
 from coaegis.common.partition import rebalance
@@ -225,10 +225,11 @@ class LearnerCore:
                  "episodes": self.episodes, "recent_returns": self.recent_returns,
                  "assignment": {w: s.tolist() for w, s in self.assignment.items()},
                  "torch_rng": torch.get_rng_state(), "config": self.config.to_dict()}
-        atomic_torch_save(state, path)
+        checkpoint.save(path, "learner", state)
 
     def load_checkpoint(self, path: Path) -> None:
-        state = torch.load(path, weights_only=False)
+        """Raises checkpoint.CheckpointError naming the file if it is not a learner checkpoint."""
+        state = checkpoint.load(path, "learner")
         self.ppo.load_state_dict(state["ppo"])
         self.version, self.step, self.episodes = state["version"], state["step"], state["episodes"]
         self.recent_returns = list(state["recent_returns"])

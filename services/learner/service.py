@@ -20,6 +20,7 @@ import torch
 
 from coaegis.common import messages
 from coaegis.common.atomic_io import atomic_write_text
+from coaegis.common.checkpoint import CheckpointError
 from coaegis.common.config import RunConfig
 from coaegis.common.timeline import LEARNER_PHASES, PhaseClock
 from coaegis.services.bus import Bus, Event
@@ -70,7 +71,10 @@ class LearnerService:
         self.checkpoint_path = self.run_dir / "checkpoints" / "learner.pt"
         self.resumed = resume
         if resume and self.checkpoint_path.exists():
-            self.core.load_checkpoint(self.checkpoint_path)
+            try:
+                self.core.load_checkpoint(self.checkpoint_path)
+            except CheckpointError as exc:  # a restart would read the same file: do not train on it
+                raise FatalError(f"cannot resume: {exc}") from None
             log.info("resumed at version %d, step %d", self.core.version, self.core.step)
         elif resume:
             log.info("--resume: no checkpoint yet, starting from the beginning")

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coaegis.common import checkpoint as checkpoint_data
 from coaegis.common.cases import REEVALUATION_STREAM, CaseSpec, slot_seed
 from coaegis.common.config import ConfigError, RunConfig, config_from_dict
 from coaegis.common.ppo import Policy, PPOLearner, policy_from_state
@@ -56,7 +57,10 @@ def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> t
     checkpoint = run_dir / "checkpoints" / "learner.pt"
     if not checkpoint.exists():
         raise EvaluateError(f"{run_dir}: no checkpoints/learner.pt (the run has not checkpointed)")
-    state = torch.load(checkpoint, weights_only=False)
+    try:
+        state = checkpoint_data.load(checkpoint, "learner")
+    except checkpoint_data.CheckpointError as exc:
+        raise EvaluateError(str(exc)) from None
     space = case.design_space
     learner = PPOLearner(case.obs_dim, space.dim, case.act_dim, config.algorithm.n_env, config.ppo, total_updates=1)
     learner.load_state_dict(state["ppo"])
