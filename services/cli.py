@@ -145,7 +145,10 @@ def resume_run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from coaegis.common.cases import env_import
+
     run_dir = Path(args.resume)
+    env_import.named_by(run_dir / "config.toml")
     try:
         config = build_config(file=run_dir / "config.toml")
         run_id = json.loads((run_dir / "run.json").read_text())["run"]

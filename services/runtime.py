@@ -100,6 +100,10 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
 
 
 def load_config(args: argparse.Namespace) -> RunConfig:
+    if args.config:
+        from coaegis.common.cases import env_import
+
+        env_import.named_by(args.config)  # an env module it names is never imported from its directory
     try:
         return build_config(args.case, file=args.config)
     except ConfigError as exc:

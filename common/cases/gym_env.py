@@ -20,7 +20,6 @@ design (the probe below).
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -29,6 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from coaegis.common.cases import algorithm_preset
+from coaegis.common.cases.env_import import import_env_module, installed_only
 from coaegis.common.cases.slots import SlotBatch
 from coaegis.common.design_space import DesignParameter, DesignSpace
 
@@ -97,11 +97,12 @@ def _import_and_spec(env: str):
         raise GymEnvRefused(f"--env {env!r}: give PKG.MODULE:ENV_ID")
     if sep:
         try:
-            importlib.import_module(module)
+            import_env_module(module)
         except Exception as exc:  # noqa: BLE001 - the user's module may fail in any way: say how
             raise GymEnvRefused(f"--env {env!r}: cannot import {module!r}: {type(exc).__name__}: {exc}") from None
     try:
-        return gym.spec(env_id)
+        with installed_only():
+            return gym.spec(env_id)
     except Exception as exc:  # noqa: BLE001 - gymnasium raises several error types for unknown ids
         raise GymEnvRefused(f"--env {env!r}: {env_id!r} is not a registered Gymnasium env "
                             f"({type(exc).__name__}: {exc})") from None
@@ -114,7 +115,8 @@ def make_env(env: str):
     from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
     spec = _import_and_spec(env)
-    made = gym.make(spec, disable_env_checker=True)
+    with installed_only():  # gym.make imports the spec's entry point
+        made = gym.make(spec, disable_env_checker=True)
     while isinstance(made, (TimeLimit, OrderEnforcing, PassiveEnvChecker)):
         made = made.env
     return made

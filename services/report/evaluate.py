@@ -43,7 +43,10 @@ def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> t
     """The run's config, case and final policy (deterministic mean action), from
     config.toml and checkpoints/learner.pt (written at the end of every run). `case_params`
     replace fields of the run's own case parameters (config.case_params) for the case built."""
+    from coaegis.common.cases import env_import
+
     run_dir = Path(run_dir)
+    env_import.named_by(run_dir / "config.toml")
     try:
         config = config_from_dict(tomllib.loads((run_dir / "config.toml").read_text()))
     except (OSError, tomllib.TOMLDecodeError, ConfigError) as exc:
