@@ -173,7 +173,7 @@ def check_archive(path: Path, raw: bytes) -> None:
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as z:
             bad = z.testzip()
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
+    except Exception as exc:  # noqa: BLE001 - zipfile fails in many ways on a damaged archive: say how
         what = "empty" if not raw else f"{len(raw)} bytes"
         raise CheckpointError(f"{path}: truncated or corrupted checkpoint: not a whole torch archive ({what}: "
                               f"{exc})") from None
