@@ -142,18 +142,23 @@ def cmd_run(argv: list[str]) -> int:
 
 
 def resume_run(args: argparse.Namespace) -> int:
-    import json
     from pathlib import Path
 
     from coaegis.common.cases import env_import
 
     run_dir = Path(args.resume)
     env_import.named_by(run_dir / "config.toml")
+    from coaegis.common.run_json import RunJsonError, read_run_id
+
+    config_file = run_dir / "config.toml"
     try:
-        config = build_config(file=run_dir / "config.toml")
-        run_id = json.loads((run_dir / "run.json").read_text())["run"]
-    except (ConfigError, OSError, ValueError, KeyError) as exc:
-        print(f"error: --resume {run_dir}: not a run directory ({exc})", file=sys.stderr)
+        if not config_file.is_file():
+            raise ConfigError(f"no {config_file}")
+        config = build_config(file=config_file)
+        run_id = read_run_id(run_dir)
+    except (ConfigError, OSError, RunJsonError) as exc:
+        text = str(exc) if str(config_file) in str(exc) or "run.json" in str(exc) else f"{config_file}: {exc}"
+        print(f"error: --resume {run_dir}: not a run directory ({text})", file=sys.stderr)
         return 2
     if (run_dir / "summary.json").exists():
         print(f"error: --resume {run_dir}: the run has already finished (summary.json exists)", file=sys.stderr)

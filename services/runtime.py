@@ -75,6 +75,7 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
     --run-dir, --run is required."""
     from pathlib import Path
 
+    from coaegis.common.run_json import read_run_id
     from coaegis.services.router import embedded
 
     if args.run_dir is None:
@@ -85,7 +86,7 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
         p.error("--run-dir takes the hub and the credentials from the run directory: drop --connect/--zenoh-config")
     run_dir = Path(args.run_dir)
     try:
-        run_id = json.loads((run_dir / "run.json").read_text())["run"]
+        run_id = read_run_id(run_dir)
         hub = embedded.read_hub(run_dir)
         if args.run is not None and args.run != run_id:
             raise embedded.AccessError(f"--run {args.run} but {run_dir / 'run.json'} names run {run_id}")

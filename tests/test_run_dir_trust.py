@@ -167,3 +167,16 @@ def test_the_env_module_is_not_imported_from_the_run_or_the_current_directory(tm
                             capture_output=True, text=True, timeout=240, env=env, cwd=run_dir)
     assert result.returncode == 0, result.stderr[-3000:]
     assert not [m for m in markers if m.exists()]
+
+
+def test_resume_and_evaluate_name_a_malformed_config_toml_or_run_json(short_run, tmp_path):
+    for i, (name, text) in enumerate([("config.toml", "seed = ["), ("config.toml", 'seed = "a"'),
+                                      ("run.json", "[1]"), ("run.json", '{"run": "../x"}')]):
+        run_dir = copy_run(short_run, tmp_path / str(i), False)
+        (run_dir / name).write_text(text)
+        result = resume(run_dir)
+        assert result.returncode == 2 and f"{run_dir / name}: " in result.stderr, result.stderr
+        if name == "config.toml":
+            (run_dir / "summary.json").write_text((short_run[0] / "summary.json").read_text())
+            result = evaluate(run_dir)
+            assert result.returncode != 0 and f"{run_dir / name}: " in result.stderr, result.stderr

@@ -31,6 +31,25 @@ from coaegis.services.runtime import (
 log = logging.getLogger("coaegis.optimiser")
 
 
+def lines_up_to(path: Path, version: int) -> list[str]:
+    """distribution.jsonl's lines of versions up to `version`. Only the last line may be cut
+    short (by a kill); a malformed line before it raises LogError naming the file and line."""
+    lines = path.read_text(errors="replace").splitlines(keepends=True)
+    kept = []
+    for number, line in enumerate(lines, start=1):
+        try:
+            record = json.loads(line)
+            if not isinstance(record, dict) or not isinstance(record.get("version"), int):
+                raise ValueError("not a record with an integer version")
+        except ValueError as exc:
+            if number == len(lines):
+                break  # a line cut short by a kill ends what we keep
+            raise LogError(f"{path}:{number}: malformed line ({exc})") from None
+        if record["version"] <= version:
+            kept.append(line)
+    return kept
+
+
 class OptimiserService:
     def __init__(self, config: RunConfig, bus: Bus, run_dir: Path, resume: bool = False):
         self.config, self.bus, self.run_dir = config, bus, Path(run_dir)
@@ -204,14 +223,8 @@ class OptimiserService:
         self.jsonl.close()
         self.prunes_written = 0
         if path.exists():
-            kept = []
-            for line in path.read_text().splitlines(keepends=True):
-                try:
-                    if json.loads(line)["version"] <= self.core.version:
-                        kept.append(line)
-                except (ValueError, KeyError, TypeError):
-                    break  # a line cut short by a kill ends what we keep
             try:
+                kept = lines_up_to(path, self.core.version)
                 self.prunes_written = len(parse(kept, path).prunes)
             except LogError as exc:
                 raise ServiceError(f"cannot resume: {exc}") from None

@@ -40,12 +40,14 @@ class MonitorError(RuntimeError):
 
 
 def read_hub(run_dir: Path) -> str | None:
-    """The Zenoh endpoint the launcher wrote to RUN_DIR/hub.txt, or None while it is not there."""
-    try:
-        text = (Path(run_dir) / "hub.txt").read_text().strip()
-    except OSError:
+    """The Zenoh endpoint the launcher wrote to RUN_DIR/hub.txt, or None while it is not there;
+    raises MonitorError naming the file if what is there is not an endpoint."""
+    if not (Path(run_dir) / "hub.txt").is_file():
         return None
-    return text or None
+    try:
+        return embedded.read_hub(run_dir)
+    except embedded.AccessError as exc:
+        raise MonitorError(str(exc)) from None
 
 
 def read_run_id(run_dir: Path) -> str | None:

@@ -50,7 +50,7 @@ def load_final_policy(run_dir: str | Path, case_params: dict | None = None) -> t
     try:
         config = config_from_dict(tomllib.loads((run_dir / "config.toml").read_text()))
     except (OSError, tomllib.TOMLDecodeError, ConfigError) as exc:
-        raise EvaluateError(f"{run_dir}: no readable config.toml ({exc})") from None
+        raise EvaluateError(f"{run_dir}: no readable config.toml ({run_dir / 'config.toml'}: {exc})") from None
     if case_params:
         try:
             config = dataclasses.replace(config, case_params={**config.case_params, **case_params})
