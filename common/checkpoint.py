@@ -33,7 +33,6 @@ import torch
 from coaegis.common.atomic_io import atomic_write
 
 KINDS = {"learner": 1, "optimiser": 1}  # kind -> the format version this coaegis writes and reads
-CONVERT_COMMAND = "coaegis convert-checkpoints RUN_DIR"
 
 _ARRAY, _SCALAR, _DEQUE = "__coaegis_ndarray__", "__coaegis_npscalar__", "__coaegis_deque__"
 _TAGS = (_ARRAY, _SCALAR, _DEQUE)
@@ -46,6 +45,12 @@ class CheckpointError(ValueError):
 
 class HoldsObjects(CheckpointError):
     """A whole archive whose pickle holds more than data: a pickled checkpoint, or a trap."""
+
+
+def convert_command(path: Path) -> str:
+    """The command that converts the pickled checkpoints of the run directory `path` lies in."""
+    run_dir = path.parent.parent if path.parent.name == "checkpoints" else "RUN_DIR"
+    return f"coaegis convert-checkpoints {run_dir}"
 
 
 def format_name(kind: str) -> str:
@@ -150,11 +155,11 @@ def load(path: str | Path, kind: str) -> dict:
     payload = read_data(path, raw)
     if not isinstance(payload, dict) or "format" not in payload:
         raise CheckpointError(f"{path}: checkpoint format missing: not one this coaegis reads ({expected}); "
-                              f"a checkpoint written by an older coaegis is converted by `{CONVERT_COMMAND}`")
+                              f"a checkpoint written by an older coaegis is converted by `{convert_command(path)}`")
     if payload["format"] != expected:
         raise CheckpointError(f"{path}: checkpoint format {payload['format']!r} is not one this coaegis reads "
                               f"({expected}); a checkpoint written by an older coaegis is converted by "
-                              f"`{CONVERT_COMMAND}`, one written by a newer one needs that coaegis")
+                              f"`{convert_command(path)}`, one written by a newer one needs that coaegis")
     state = payload.get("state")
     try:
         ok = isinstance(state, dict) and payload.get("sha256") == digest(state)
@@ -188,7 +193,7 @@ def read_data(path: Path, raw: bytes):
     except pickle.UnpicklingError as exc:
         raise HoldsObjects(f"refusing {path}: it holds Python objects, not data (torch.load weights_only=True: "
                               f"{unpickler_reason(exc)}); if it was written by an older coaegis and the run "
-                              f"directory is yours, `{CONVERT_COMMAND}` converts it") from None
+                              f"directory is yours, `{convert_command(path)}` converts it") from None
     except Exception as exc:  # noqa: BLE001 - torch's reader fails in many ways on a damaged file: say how
         raise CheckpointError(f"{path}: corrupted checkpoint: {type(exc).__name__}: {first_line(exc)}") from None
 

@@ -55,6 +55,21 @@ def as_pickles(run_dir: Path) -> None:
         torch.save(checkpoint.load(path, checkpoint.kind_of(path)), path)
 
 
+def test_the_services_refuse_a_pickle_payload_and_exit_3(short_run, tmp_path):
+    """Started by hand on the run directory (as in a cluster), each service refuses before it
+    trains: exit 3 (a launcher does not restart it), the file named, the payload never run."""
+    marker = tmp_path / "pwned"
+    run_dir = copy_run(short_run, tmp_path, False)
+    for service, name in (("learner", "learner.pt"), ("optimiser", "optimiser.pt")):
+        path = run_dir / "checkpoints" / name
+        torch.save({"state": Trap(marker)}, path)
+        result = coaegis(service, "--run", "r1", "--config", str(run_dir / "config.toml"), "--run-dir", str(run_dir),
+                         "--resume", "--zenoh-mode", "peer", "--listen", "tcp/127.0.0.1:0", timeout=120)
+        assert result.returncode == 3, result.stderr[-2000:]
+        assert f"cannot resume: refusing {path}: it holds Python objects, not data" in result.stderr
+        assert not marker.exists()
+
+
 @pytest.mark.parametrize("name", ["learner.pt", "optimiser.pt"])
 def test_a_pickle_payload_is_refused_by_evaluate_and_resume_and_never_runs(short_run, tmp_path, name):
     marker = tmp_path / "pwned"
@@ -104,7 +119,7 @@ def test_an_old_run_evaluates_after_convert_checkpoints_and_not_before(short_run
     assert reference.returncode == 0, reference.stderr
     as_pickles(run_dir)
     refused = evaluate(run_dir)
-    assert refused.returncode != 0 and "coaegis convert-checkpoints RUN_DIR" in refused.stderr
+    assert refused.returncode != 0 and f"`coaegis convert-checkpoints {run_dir}`" in refused.stderr
     asked = coaegis("convert-checkpoints", str(run_dir), stdin=subprocess.DEVNULL)
     assert asked.returncode != 0 and "unpickles" in asked.stderr and "--yes" in asked.stderr
     assert not list((run_dir / "checkpoints").glob("*.pickle.bak"))
@@ -127,7 +142,7 @@ def test_an_old_interrupted_run_resumes_after_convert_checkpoints_with_the_unint
     def old_then_converted(run_dir: Path) -> None:
         as_pickles(run_dir)
         refused = resume(run_dir)
-        assert refused.returncode != 0 and "coaegis convert-checkpoints RUN_DIR" in refused.stderr
+        assert refused.returncode != 0 and f"`coaegis convert-checkpoints {run_dir}`" in refused.stderr
         assert not (run_dir / "summary.json").exists()
         converted = coaegis("convert-checkpoints", str(run_dir), "--yes")
         assert converted.returncode == 0, converted.stderr
