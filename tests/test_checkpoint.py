@@ -139,7 +139,8 @@ def test_a_mixture_with_adam_state_round_trips(tmp_path):
     designs, _ = mix.sample(ids, torch.Generator().manual_seed(1))
     mix.update(ids, designs, np.random.default_rng(1).normal(size=12))  # Adam moments and steps
     mix.prune({0: 1.0, 1: 0.0, 2: 0.5}, 0.34, step=10)
-    _, back = round_trip(tmp_path, "optimiser", {"mixture": mix.state_dict(), "gen": np.random.default_rng(5).bit_generator.state})
+    state = {"mixture": mix.state_dict(), "gen": np.random.default_rng(5).bit_generator.state}
+    _, back = round_trip(tmp_path, "optimiser", state)
     other = GaussianMixture(space, 3, np.random.default_rng(9))
     other.load_state_dict(back["mixture"])
     same(other.state_dict(), mix.state_dict())

@@ -10,7 +10,6 @@ only installed packages and PYTHONPATH supply them. The import is said on stderr
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
