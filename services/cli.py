@@ -20,6 +20,8 @@ SERVICES = {
     "study": ("coaegis.services.study.cli", "run a seeds x modes grid of runs (resumable) and aggregate it"),
     "sweep": ("coaegis.services.sweep.cli", "train a fixed design at every grid point: the design space's ground truth"),
     "analyse": ("coaegis.services.analysis_cli", "a design's physics (ppf: critical speeds; glider: glide, roll, wing modes)"),
+    "convert-checkpoints": ("coaegis.services.convert_checkpoints",
+                            "convert a trusted run's pickled checkpoints (older coaegis) to the data-only format"),
     "cases": ("coaegis.services.cases_cli", "the cases this installation can run, built in or from plugins"),
     "router": ("coaegis.services.router.cli", "run a Zenoh router for a multi-machine cluster"),
     "certs": ("coaegis.services.router.certs", "generate a development CA, per-role certificates and passwords"),
@@ -140,18 +142,33 @@ def cmd_run(argv: list[str]) -> int:
 
 
 def resume_run(args: argparse.Namespace) -> int:
-    import json
     from pathlib import Path
 
+    from coaegis.common.cases import env_import
+
     run_dir = Path(args.resume)
+    env_import.named_by(run_dir / "config.toml")
+    from coaegis.common.run_json import RunJsonError, read_run_id
+
+    config_file = run_dir / "config.toml"
     try:
-        config = build_config(file=run_dir / "config.toml")
-        run_id = json.loads((run_dir / "run.json").read_text())["run"]
-    except (ConfigError, OSError, ValueError, KeyError) as exc:
-        print(f"error: --resume {run_dir}: not a run directory ({exc})", file=sys.stderr)
+        if not config_file.is_file():
+            raise ConfigError(f"no {config_file}")
+        config = build_config(file=config_file)
+        run_id = read_run_id(run_dir)
+    except (ConfigError, OSError, RunJsonError) as exc:
+        text = str(exc) if str(config_file) in str(exc) or "run.json" in str(exc) else f"{config_file}: {exc}"
+        print(f"error: --resume {run_dir}: not a run directory ({text})", file=sys.stderr)
         return 2
     if (run_dir / "summary.json").exists():
         print(f"error: --resume {run_dir}: the run has already finished (summary.json exists)", file=sys.stderr)
+        return 2
+    from coaegis.common import checkpoint
+
+    try:  # before any process starts: nothing trains on a checkpoint that is not read
+        checkpoint.check_run_dir(run_dir)
+    except checkpoint.CheckpointError as exc:
+        print(f"error: --resume {run_dir}: {exc}", file=sys.stderr)
         return 2
     from coaegis.services.launcher.local import run_local
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -75,6 +74,7 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
     --run-dir, --run is required."""
     from pathlib import Path
 
+    from coaegis.common.run_json import read_run_id
     from coaegis.services.router import embedded
 
     if args.run_dir is None:
@@ -85,7 +85,7 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
         p.error("--run-dir takes the hub and the credentials from the run directory: drop --connect/--zenoh-config")
     run_dir = Path(args.run_dir)
     try:
-        run_id = json.loads((run_dir / "run.json").read_text())["run"]
+        run_id = read_run_id(run_dir)
         hub = embedded.read_hub(run_dir)
         if args.run is not None and args.run != run_id:
             raise embedded.AccessError(f"--run {args.run} but {run_dir / 'run.json'} names run {run_id}")
@@ -100,6 +100,10 @@ def join_local_run(p: argparse.ArgumentParser, args: argparse.Namespace, role: s
 
 
 def load_config(args: argparse.Namespace) -> RunConfig:
+    if args.config:
+        from coaegis.common.cases import env_import
+
+        env_import.named_by(args.config)  # an env module it names is never imported from its directory
     try:
         return build_config(args.case, file=args.config)
     except ConfigError as exc:
