@@ -29,6 +29,10 @@ import pytest
 
 from runs import run_short  # noqa: E402
 
+# MuJoCo's first import probes for GLFW by running a process; done here, once, it is no unit
+# test's doing, whichever test happens to import a case first.
+import mujoco  # noqa: E402,F401
+
 try:
     import zenoh
 except ImportError:  # (the guard then has no session to refuse)
