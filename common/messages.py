@@ -24,7 +24,7 @@ import numpy as np
 from coaegis.common.rollout import ROLLOUT_ARRAYS
 from coaegis.common.timeline import WORKER_PHASES
 
-SCHEMA_VERSION = 2  # 2: `round` names its missing slots; a worker of version 1 cannot read it
+SCHEMA_VERSION = 3  # the wire format of every kind; a process of another version reads none of them
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
 """Hard cap on any message. The largest legitimate ones, glider fragments of 128 slots x 512 steps,
 are about 10 MiB; Zenoh itself silently drops messages somewhere above 50 MiB."""
