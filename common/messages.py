@@ -534,16 +534,20 @@ def _final_design(m: dict, n_params: int) -> dict:
 
 def distribution(*, step: int, version: int, epoch: int, phase: str, mode: str, space: dict,
                  components: list[dict], ranking: list[dict], n_prunes: int, postponed_prunes: list[dict],
-                 recent_designs: list[dict], n_updates: int, final_design: dict | None = None) -> dict:
+                 recent_designs: list[dict], n_updates: int, final_design: dict | None = None,
+                 new_prunes: list[dict] | None = None) -> dict:
     """The design optimiser's state of the design distribution at environment step `step`:
     `space` its names, bounds and units; `components` each with id, live, mean, cov, scale_tril
     (physical units) and pruned_at; `ranking` the last evaluation's components by return;
     `n_prunes` the prunes so far (their records answer a prunes query); `recent_designs` the
-    designs and returns observed since the last state; `final_design` once one is chosen."""
+    designs and returns observed since the last state; `final_design` once one is chosen;
+    `new_prunes` the records of the prunes this state is the first to count, so that a
+    subscriber shows a prune with the state it changes (a joiner asks for the rest)."""
     return {"step": step, "version": version, "epoch": epoch, "phase": phase, "mode": mode, "space": space,
             "components": components, "ranking": ranking, "n_prunes": n_prunes,
             "postponed_prunes": postponed_prunes, "recent_designs": recent_designs, "n_updates": n_updates,
-            **({"final_design": final_design} if final_design is not None else {})}
+            **({"final_design": final_design} if final_design is not None else {}),
+            **({"new_prunes": new_prunes} if new_prunes else {})}
 
 
 def _decode_distribution(m: dict) -> dict:
@@ -572,7 +576,16 @@ def _decode_distribution(m: dict) -> dict:
         "recent_designs": _list(m, "recent_designs"),
         "n_updates": _int(m, "n_updates"),
         **final,
+        **({"new_prunes": _new_prunes(m)} if "new_prunes" in m else {}),
     }
+
+
+def _new_prunes(m: dict) -> list[dict]:
+    """The records of the last prunes a state counts: indices n_prunes - len, ..., n_prunes - 1."""
+    records, n = _list(m, "new_prunes", 10_000), _int(m, "n_prunes")
+    if len(records) > n:
+        raise MessageError("out_of_range", f"new_prunes: {len(records)} records, the state counts {n} prunes")
+    return [_prune_record(r, i) for i, r in enumerate(records, start=n - len(records))]
 
 
 def _prune_record(r: Any, index: int) -> dict:

@@ -315,15 +315,15 @@ def test_a_monitor_that_joins_mid_run_gets_the_whole_prune_history_by_query(opti
         pump(optimiser, source, state, lambda: len(state.snapshot()["prune_events"]) == 1, "the first prune's record")
         assert source.prune_queries >= 1 and not state.prunes_missing()
         assert canon(state.prune_history) == canon(optimiser.core.prune_records())
-        # the next prune reaches the monitor as a count in the state; it asks for the record (the
-        # questions asked so far are answered first, so that none of them brings it)
+        # the next prune reaches the monitor with the state that first counts it, so it needs no
+        # question (the questions asked so far are answered first, so that none of them brings it)
         pump(optimiser, source, state, lambda: state.dist is not None and state.dist["n_prunes"] == 1, "the state")
         settle = time.monotonic() + 1.5
         pump(optimiser, source, state, lambda: time.monotonic() > settle, "the questions asked to be answered")
         asked = source.prune_queries
         advance_until(optimiser, 2, version)
         pump(optimiser, source, state, lambda: len(state.snapshot()["prune_events"]) == 2, "the second prune's record")
-        assert source.prune_queries > asked
+        assert source.prune_queries == asked
         assert canon(state.snapshot()["prune_events"]) == canon(optimiser.core.prune_records())
         assert state.dist["n_prunes"] == 2 and "prune_events" not in state.dist
     finally:
@@ -427,3 +427,30 @@ def test_distribution_state_is_a_query_and_take_recent_drains_what_it_showed(opt
 def test_a_fresh_core_counts_no_prunes_and_has_no_records():
     core = OptimiserCore(build_config("smd", overrides=CONFIG), get_case("smd"))
     assert core.distribution_state()["n_prunes"] == 0 and core.prune_records() == []
+
+
+@pytest.mark.integration
+def test_the_published_state_carries_the_prunes_it_is_the_first_to_count_once(optimiser):
+    """A subscriber shows a prune with the state it changes: the state that first counts a prune
+    carries its record; no later state carries it again."""
+    carried = []
+    version = 0
+    while len(optimiser.core.prune_events) < 2:
+        advance(optimiser, version)
+        version += 1
+        published = messages.decode("distribution", optimiser.last_state)
+        carried += published.get("new_prunes", [])
+        assert published["n_prunes"] == len(carried)  # each record in the one state that first counts it
+    assert canon(carried) == canon(optimiser.core.prune_records())
+
+
+def test_a_state_whose_new_prunes_do_not_end_at_its_count_is_refused():
+    state = {"step": 0, "version": 0, "epoch": 0, "phase": "codesign", "mode": "gmm",
+             "space": {"names": ["k"], "lower": [0.0], "upper": [1.0], "units": [""]},
+             "components": [{"id": 0, "mean": [0.5]}], "ranking": [], "n_prunes": 2, "postponed_prunes": [],
+             "recent_designs": [], "n_updates": 0}
+    record = {"kind": "prune", "index": 1, "step": 10, "version": 1, "pruned": [1], "survivors": [0]}
+    ok = messages.decode("distribution", messages.encode("distribution", {**state, "new_prunes": [record]}))
+    assert ok["new_prunes"] == [record]
+    with pytest.raises(messages.MessageError, match="prunes"):
+        messages.encode("distribution", {**state, "new_prunes": [{**record, "index": 0}]})

@@ -27,7 +27,7 @@ SETTINGS = range(12)  # random settings per kind
 DERIVED = {"fragment": {"n_steps", "n_slots", "obs_dim", "act_dim", "design_dim"}, "allocation": {"n_env"},
            "eval_request": {"n_items"}, "eval_result": {"n_items"}}
 OPTIONAL = {"final_report": {"candidates", "pruned_candidates", "choice"},
-            "distribution": {"final_design"}}  # omitted when not given
+            "distribution": {"final_design", "new_prunes"}}  # omitted when not given
 KEYWORDS = {"return_": "return"}  # arguments named for a field that is a Python keyword
 
 # msgpack keeps a map's order: the order each kind goes on the wire in
@@ -47,7 +47,7 @@ WIRE_ORDER = {
     "final_report": ["components", "best_design", "best_eval_return", "eval_steps", "candidates",
                      "pruned_candidates", "choice"],
     "distribution": ["step", "version", "epoch", "phase", "mode", "space", "components", "ranking", "n_prunes",
-                     "postponed_prunes", "recent_designs", "n_updates", "final_design"],
+                     "postponed_prunes", "recent_designs", "n_updates", "final_design", "new_prunes"],
     "prune_history": ["prunes"],
     "metrics": ["step", "version", "values"],
     "control": ["command", "reason"],
@@ -158,9 +158,11 @@ def arguments(kind: str, seed: int) -> dict:
                 "components": [{"id": i, "live": i < 2, "mean": [float(x) for x in rng.uniform(-1, 1, 2)],
                                 "cov": [[0.04, 0.0], [0.0, 0.04]], "scale_tril": [[0.2, 0.0], [0.0, 0.2]],
                                 "pruned_at": None if i < 2 else 61_440} for i in range(1 + seed % 4)],
-                "ranking": [{"component": 0, "eval_return": -285.3}], "n_prunes": seed % 3,
+                "ranking": [{"component": 0, "eval_return": -285.3}], "n_prunes": 1 + seed % 3,
                 "postponed_prunes": [], "recent_designs": [{"design": [0.1, 0.2], "return": -300.0}],
-                "n_updates": seed, **final}
+                "n_updates": seed, **final,
+                "new_prunes": [{"kind": "prune", "index": seed % 3, "step": 61_440, "version": 15, "pruned": [1, 5],
+                                "survivors": [0, 3], "eval_returns": {"0": -462.2}}]}
     if kind == "prune_history":
         return {"prunes": [{"kind": "prune", "index": i, "step": 61_440 * (i + 1), "version": 15 * (i + 1),
                             "pruned": [int(c) for c in _ids(rng, 2, 8)], "survivors": [int(c) for c in _ids(rng, 2, 8)],

@@ -236,10 +236,11 @@ class OptimiserService:
         """Publish the state and write it to distribution.jsonl, after the records of the prunes
         it is the first to count; its recent designs are then drained (each is shown once)."""
         state = self.core.distribution_state()
-        self.last_state = messages.encode("distribution", state)
+        new = self.core.prune_records(self.prunes_written)
+        self.last_state = messages.encode("distribution", messages.distribution(**state, new_prunes=new))
         self.core.take_recent()
         self.bus.put_bytes(self.bus.keys.distribution, self.last_state, droppable=True)
-        for record in self.core.prune_records(self.prunes_written):
+        for record in new:
             self.jsonl.write(json.dumps(record) + "\n")
             self.prunes_written += 1
         self.jsonl.write(json.dumps(state) + "\n")

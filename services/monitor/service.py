@@ -230,6 +230,7 @@ class LiveSource:
         if msg is None:
             return
         if event.kind == "distribution":
+            state.apply_prunes(msg.pop("new_prunes", []), now=wall)  # before the state that counts them
             state.apply_distribution(msg, now=wall)
             self._ask_missing_prunes(state)
         elif event.kind == "prune_history":
